@@ -1,0 +1,140 @@
+"""From the controller's 2-D acceleration to the autopilot's airspeed, course and altitude.
+
+Integrating the acceleration open-loop into a velocity command drifts (Euler steps of a
+rotating vector inflate the speed, and the autopilot's lag feeds back through the heading), so
+the conversion is made about the *measured* velocity, over the autopilot's response times:
+the along-track part changes the airspeed by a_t·tau_speed, the cross-track part asks for the
+turn rate a_n/V, held for tau_course. Every command is clipped to the envelope.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from numpy.typing import ArrayLike
+
+from onboard.mission import AutopilotLink, Envelope
+
+
+@dataclass(frozen=True, slots=True)
+class GuidedCommand:
+    """What ArduPlane GUIDED takes: MAV_CMD_GUIDED_CHANGE_SPEED / _HEADING / _ALTITUDE."""
+
+    airspeed: float  # m/s
+    course_deg: float  # course over ground, compass degrees in [0, 360)
+    lateral_accel: float  # m/s², the turn's limit (sets the bank)
+    altitude: float  # m above the mission origin
+
+
+def compass_deg(vx_east: float, vy_north: float) -> float:
+    """Compass course (deg, [0, 360)) of an ENU velocity."""
+    return _deg360(math.degrees(math.atan2(vx_east, vy_north)))
+
+
+def _deg360(a: float) -> float:
+    """a in [0, 360): a % 360 can round to exactly 360.0, which ArduPlane DENIES."""
+    c = a % 360.0
+    return 0.0 if c >= 360.0 else c
+
+
+def acceleration_to_command(
+    acc: ArrayLike, vel: ArrayLike, airspeed: float, altitude: float,
+    envelope: Envelope, link: AutopilotLink,
+) -> GuidedCommand:
+    """Convert the horizontal acceleration ``acc`` (ENU m/s²) into a GUIDED command.
+
+    ``vel`` is the measured ground velocity (ENU m/s), ``airspeed`` the measured airspeed.
+    """
+    vx, vy = float(vel[0]), float(vel[1])
+    V = math.hypot(vx, vy)
+    ax, ay = float(acc[0]), float(acc[1])
+    if V < 1.0:  # no meaningful track yet: fly at the envelope's middle along the acceleration
+        course = compass_deg(ax, ay) if math.hypot(ax, ay) > 0 else 0.0
+        mid = 0.5 * (envelope.airspeed_min + envelope.airspeed_max)
+        return GuidedCommand(mid, course, envelope.max_lateral_accel, altitude)
+    tx, ty = vx / V, vy / V
+    a_t = ax * tx + ay * ty
+    a_n = -ax * ty + ay * tx  # positive: acceleration to the left (counter-clockwise turn)
+    speed = min(max(airspeed + a_t * link.tau_speed, envelope.airspeed_min), envelope.airspeed_max)
+    w_max = envelope.max_turn_rate(V)
+    w = min(max(a_n / V, -w_max), w_max)
+    course_math = math.atan2(ty, tx) + w * link.tau_course
+    course = _deg360(90.0 - math.degrees(course_math))
+    return GuidedCommand(speed, course, envelope.max_lateral_accel, altitude)
+
+
+@dataclass(frozen=True, slots=True)
+class Sent:
+    """The last command of each kind put on the link, and when."""
+
+    airspeed: float | None = None
+    course_deg: float | None = None
+    altitude: float | None = None
+    t_airspeed: float = -math.inf
+    t_course: float = -math.inf
+    t_altitude: float = -math.inf
+
+
+class CommandBudget:
+    """Sends a command only when it changes beyond a deadband, and within a link budget.
+
+    A token bucket holds at most one second of the budget; a changed value waits for a token,
+    the largest relative change first. A value unchanged for ``refresh_s`` is sent again so that a
+    lost COMMAND does not leave the autopilot on a stale setpoint.
+    """
+
+    def __init__(self, link: AutopilotLink, refresh_s: float = 3.0) -> None:
+        self.link = link
+        self.refresh_s = refresh_s
+        self.sent = Sent()
+        self._tokens = link.max_commands_per_s
+        self._t_last: float | None = None
+
+    def due(self, cmd: GuidedCommand, now: float) -> list[str]:
+        """The kinds ('airspeed', 'course', 'altitude') to send now; marks them as sent."""
+        link = self.link
+        if self._t_last is not None:
+            dt = max(0.0, now - self._t_last)
+            self._tokens = min(link.max_commands_per_s, self._tokens + dt * link.max_commands_per_s)
+        self._t_last = now
+        s = self.sent
+        wants: list[tuple[float, str]] = []
+
+        def need(old: float | None, new: float, band: float, t_old: float, wrap: bool) -> float:
+            if old is None:
+                return math.inf
+            diff = abs((new - old + 180.0) % 360.0 - 180.0) if wrap else abs(new - old)
+            if diff > band:
+                return diff / band
+            return 0.5 if now - t_old >= self.refresh_s else 0.0
+
+        for kind, old, new, band, t_old, wrap in (
+            ("course", s.course_deg, cmd.course_deg, link.deadband_course_deg, s.t_course, True),
+            ("airspeed", s.airspeed, cmd.airspeed, link.deadband_speed, s.t_airspeed, False),
+            ("altitude", s.altitude, cmd.altitude, link.deadband_alt, s.t_altitude, False),
+        ):
+            score = need(old, new, band, t_old, wrap)
+            if score > 0:
+                wants.append((score, kind))
+        wants.sort(reverse=True)
+        out: list[str] = []
+        for _, kind in wants:
+            if self._tokens < 1.0:
+                break
+            self._tokens -= 1.0
+            out.append(kind)
+        if out:
+            upd = {}
+            if "course" in out:
+                upd.update(course_deg=cmd.course_deg, t_course=now)
+            if "airspeed" in out:
+                upd.update(airspeed=cmd.airspeed, t_airspeed=now)
+            if "altitude" in out:
+                upd.update(altitude=cmd.altitude, t_altitude=now)
+            self.sent = replace(s, **upd)
+        return out
+
+    def reset(self) -> None:
+        """Forget what was sent (after a mode change the autopilot forgets its overrides)."""
+        self.sent = Sent()

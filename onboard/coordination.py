@@ -1,0 +1,300 @@
+"""The coordination controller of Section II: the (M,N)-potential and the control laws.
+
+Pure numpy, no IO, no clock. Every law returns the 2-D acceleration of agents from the team's
+positions ``X`` and velocities ``V`` (shape (N, 2), the local horizontal frame in metres), the
+virtual leader's motion and the settings of Table I. The daemon, the lockstep simulator and the
+tests all call these very functions.
+
+Notation is the paper's: ``theta`` phases about the VL, ``r0`` and ``omega0`` the limit cycle
+(4), ``K_r``, ``K_rdot``, ``K_rtheta``, ``K_theta``, ``K_thetadot``, ``K_thetad`` the gains of
+(3) and (11), ``K`` the potential's gains K_1..K_M.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+# Below this distance to the VL the polar frame is meaningless (u_theta divides by r).
+R_MIN = 1.0
+
+
+class LawGains(Protocol):
+    """The gains the laws read (onboard.mission.Gains provides them)."""
+
+    K_r: float
+    K_rdot: float
+    K_rtheta: float
+    K_theta: float
+    K_thetadot: float
+    K_thetad: float
+
+
+@dataclass(frozen=True, slots=True)
+class PlainGains:
+    """Gains given directly, for tests and for guidance that reuses the laws."""
+
+    K_r: float = 1.0
+    K_rdot: float = 1.0
+    K_rtheta: float = 0.0
+    K_theta: float = 1.0
+    K_thetadot: float = 1.0
+    K_thetad: float = 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# (M, N)-potential, Eq. (1)
+
+
+def pattern_gains(M: int, magnitude: float = 1.0) -> Array:
+    """Gains K_1..K_M whose global minima are exactly the (M,N)-patterns (Theorem 2.1).
+
+    K_m > 0 for m < M and K_M < 0.
+    """
+    if M < 1:
+        raise ValueError(f"M = {M}: must be at least 1")
+    K = np.full(M, float(magnitude))
+    K[-1] = -float(magnitude)
+    return K
+
+
+def pattern_minimum(N: int, M: int, K: ArrayLike) -> float:
+    """U* = K_M·N / (2M²), the value of Eq. (1) on an (M,N)-pattern."""
+    return float(np.asarray(K, dtype=float)[M - 1]) * N / (2.0 * M * M)
+
+
+def order_parameters(theta: ArrayLike, M: int) -> NDArray[np.complex128]:
+    """p_m = (1/N)·sum_j exp(i·m·theta_j) for m = 1..M: O(N·M)."""
+    th = np.asarray(theta, dtype=float)
+    m = np.arange(1, M + 1, dtype=float)
+    return np.exp(1j * np.outer(m, th)).mean(axis=1)
+
+
+def potential(theta: ArrayLike, M: int, K: ArrayLike) -> float:
+    """The (M,N)-potential U^{M,N}(theta), Eq. (1), through the order parameters.
+
+    U = sum_m K_m/(2m²N)·sum_k sum_j cos m(theta_k - theta_j) = sum_m K_m·N/(2m²)·|p_m|².
+    """
+    th = np.asarray(theta, dtype=float)
+    N = th.size
+    Kv = _gains(K, M)
+    p = order_parameters(th, M)
+    m = np.arange(1, M + 1, dtype=float)
+    return float(np.sum(Kv * N / (2.0 * m * m) * (p.real**2 + p.imag**2)))
+
+
+def potential_gradient(theta: ArrayLike, M: int, K: ArrayLike) -> Array:
+    """dU/dtheta_k for every k at once (gradient of Eq. 1) in O(N·M).
+
+    dU/dtheta_k = -sum_m (K_m/m)·Im(conj(p_m)·exp(i·m·theta_k)).
+    """
+    th = np.asarray(theta, dtype=float)
+    Kv = _gains(K, M)
+    m = np.arange(1, M + 1, dtype=float)
+    E = np.exp(1j * np.outer(m, th))  # (M, N)
+    p = E.mean(axis=1)
+    return -((Kv / m) @ (np.conj(p)[:, None] * E).imag)
+
+
+def potential_naive(theta: ArrayLike, M: int, K: ArrayLike) -> float:
+    """Eq. (1) as printed: the O(N²·M) double sum (reference for tests and benchmarks)."""
+    th = np.asarray(theta, dtype=float)
+    N = th.size
+    Kv = _gains(K, M)
+    d = th[:, None] - th[None, :]
+    return float(sum(Kv[m - 1] / (2.0 * m * m * N) * np.cos(m * d).sum() for m in range(1, M + 1)))
+
+
+def potential_gradient_naive(theta: ArrayLike, M: int, K: ArrayLike) -> Array:
+    """dU/dtheta_k by the double sum: -sum_m K_m/(m·N)·sum_j sin m(theta_k - theta_j)."""
+    th = np.asarray(theta, dtype=float)
+    N = th.size
+    Kv = _gains(K, M)
+    d = th[:, None] - th[None, :]
+    g = np.zeros(N)
+    for m in range(1, M + 1):
+        g -= Kv[m - 1] / (m * N) * np.sin(m * d).sum(axis=1)
+    return g
+
+
+def _gains(K: ArrayLike, M: int) -> Array:
+    Kv = np.asarray(K, dtype=float).reshape(-1)
+    if Kv.size != M:
+        raise ValueError(f"K has {Kv.size} gains, M = {M} needs {M}")
+    return Kv
+
+
+# ---------------------------------------------------------------------------------------------
+# Polar state about the VL, Eq. (2)
+
+
+def polar(rel_pos: ArrayLike, rel_vel: ArrayLike) -> tuple[Array, Array, Array, Array]:
+    """(r, theta, r_dot, theta_dot) of positions/velocities relative to the VL, Eq. (2)."""
+    P = np.atleast_2d(np.asarray(rel_pos, dtype=float))
+    W = np.atleast_2d(np.asarray(rel_vel, dtype=float))
+    x, y = P[:, 0], P[:, 1]
+    r = np.hypot(x, y)
+    theta = np.arctan2(y, x)
+    rs = np.maximum(r, R_MIN)
+    r_dot = (x * W[:, 0] + y * W[:, 1]) / rs
+    theta_dot = (x * W[:, 1] - y * W[:, 0]) / (rs * rs)
+    return r, theta, r_dot, theta_dot
+
+
+# ---------------------------------------------------------------------------------------------
+# Control laws (3), (9), (11), (14) and the flight-simplified law of Section IV-B
+
+
+def accelerations(
+    X: ArrayLike,
+    V: ArrayLike,
+    X_vl: ArrayLike,
+    V_vl: ArrayLike,
+    A_vl: ArrayLike,
+    *,
+    M: int,
+    K: ArrayLike,
+    r0: float,
+    omega0: float,
+    gains: LawGains,
+    constraint: tuple[int, float] | None = None,
+    simplified: bool = False,
+    agents: ArrayLike | None = None,
+) -> Array:
+    """Accelerations of the agents ``agents`` (default all) of the team, Eqs. (3) and (11).
+
+    ``A_vl`` is the VL's acceleration feed-forward: X_vl'' in (3)/(11), or u_d in (9)/(14) when
+    the VL is the team's centre of mass. ``constraint = (j, theta_d)`` adds the phase constraint
+    of Corollary 2.4 on agent j (an index into X). ``simplified`` selects the approximations of
+    Section IV-B: u_r ~ -K_r(r-r0) - K_rdot·r_dot - |X_k'|·omega0 and
+    u_theta ~ -(1/r)(K_theta·dU/dtheta_k + K_thetadot·(theta_dot_k - omega0)).
+    Returns an array of shape (len(agents), 2).
+    """
+    X = np.asarray(X, dtype=float)
+    V = np.asarray(V, dtype=float)
+    rel = X - np.asarray(X_vl, dtype=float)
+    vrel = V - np.asarray(V_vl, dtype=float)
+    r_all, theta, r_dot_all, theta_dot_all = polar(rel, vrel)
+    idx = np.arange(X.shape[0]) if agents is None else np.atleast_1d(np.asarray(agents))
+
+    # Only the selected agents' gradient is needed, but p_m needs every phase: O(N·M).
+    Kv = _gains(K, M)
+    m = np.arange(1, M + 1, dtype=float)
+    p = np.exp(1j * np.outer(m, theta)).mean(axis=1)
+    Ek = np.exp(1j * np.outer(m, theta[idx]))
+    dU = -((Kv / m) @ (np.conj(p)[:, None] * Ek).imag)
+
+    r = r_all[idx]
+    rs = np.maximum(r, R_MIN)
+    th = theta[idx]
+    r_dot = r_dot_all[idx]
+    th_dot = theta_dot_all[idx]
+    g = gains
+    dth = th_dot - omega0
+    if simplified:
+        speed = np.hypot(V[idx, 0], V[idx, 1])
+        u_r = -g.K_r * (r - r0) - g.K_rdot * r_dot - speed * omega0
+        u_th = -(g.K_theta * dU + g.K_thetadot * dth) / rs
+    else:
+        u_r = -g.K_r * (r - r0) - g.K_rdot * r_dot - g.K_rtheta * r * dth**2 - r * th_dot**2
+        u_th = (
+            -(g.K_theta * dU + g.K_thetadot * dth) / rs
+            - (1.0 - g.K_rtheta) * r_dot * dth
+            + 2.0 * r_dot * th_dot
+        )
+    if constraint is not None:
+        j, theta_d = constraint
+        u_th = u_th - np.where(idx == j, g.K_thetad * np.sin(theta[j] - theta_d) / rs, 0.0)
+    c, s = np.cos(th), np.sin(th)
+    A = np.asarray(A_vl, dtype=float)
+    return np.stack((u_r * c - u_th * s + A[0], u_r * s + u_th * c + A[1]), axis=1)
+
+
+def centre_of_mass(X: ArrayLike, V: ArrayLike) -> tuple[Array, Array]:
+    """The VL of Eq. (8): the team's centre of mass and its velocity."""
+    X = np.asarray(X, dtype=float)
+    V = np.asarray(V, dtype=float)
+    return X.mean(axis=0), V.mean(axis=0)
+
+
+def law3(
+    k: int, X: ArrayLike, V: ArrayLike, X_vl: ArrayLike, V_vl: ArrayLike, A_vl: ArrayLike,
+    *, M: int, K: ArrayLike, r0: float, omega0: float, gains: LawGains,
+) -> Array:
+    """Eq. (3): agent k about a known VL trajectory (X_vl, V_vl, X_vl'')."""
+    return accelerations(
+        X, V, X_vl, V_vl, A_vl, M=M, K=K, r0=r0, omega0=omega0, gains=gains, agents=[k]
+    )[0]
+
+
+def law9(
+    k: int, X: ArrayLike, V: ArrayLike, u_d: ArrayLike,
+    *, M: int, K: ArrayLike, r0: float, omega0: float, gains: LawGains,
+) -> Array:
+    """Eq. (9): agent k about the VL at the centre of mass (8), with desired VL motion u_d."""
+    X_vl, V_vl = centre_of_mass(X, V)
+    return accelerations(
+        X, V, X_vl, V_vl, u_d, M=M, K=K, r0=r0, omega0=omega0, gains=gains, agents=[k]
+    )[0]
+
+
+def law11(
+    k: int, X: ArrayLike, V: ArrayLike, X_vl: ArrayLike, V_vl: ArrayLike, A_vl: ArrayLike,
+    *, M: int, K: ArrayLike, r0: float, omega0: float, gains: LawGains, j: int, theta_d: float,
+) -> Array:
+    """Eq. (11): Eq. (3) with agent j's phase constrained to theta_d (Corollary 2.4)."""
+    return accelerations(
+        X, V, X_vl, V_vl, A_vl, M=M, K=K, r0=r0, omega0=omega0, gains=gains,
+        constraint=(j, theta_d), agents=[k],
+    )[0]
+
+
+def law14(
+    k: int, X: ArrayLike, V: ArrayLike, u_d: ArrayLike,
+    *, M: int, K: ArrayLike, r0: float, omega0: float, gains: LawGains, j: int, theta_d: float,
+) -> Array:
+    """Eq. (14): the VL at the centre of mass with agent j's phase constrained (Cor. 2.5)."""
+    X_vl, V_vl = centre_of_mass(X, V)
+    return accelerations(
+        X, V, X_vl, V_vl, u_d, M=M, K=K, r0=r0, omega0=omega0, gains=gains,
+        constraint=(j, theta_d), agents=[k],
+    )[0]
+
+
+def law_flight(
+    k: int, X: ArrayLike, V: ArrayLike, X_vl: ArrayLike, V_vl: ArrayLike, A_vl: ArrayLike,
+    *, M: int, K: ArrayLike, r0: float, omega0: float, gains: LawGains,
+    constraint: tuple[int, float] | None = None,
+) -> Array:
+    """The flight-simplified law of Section IV-B for agent k (VL given, or centre of mass)."""
+    return accelerations(
+        X, V, X_vl, V_vl, A_vl, M=M, K=K, r0=r0, omega0=omega0, gains=gains,
+        constraint=constraint, simplified=True, agents=[k],
+    )[0]
+
+
+def lyapunov(
+    X: ArrayLike, V: ArrayLike, X_vl: ArrayLike, V_vl: ArrayLike,
+    *, M: int, K: ArrayLike, r0: float, omega0: float, gains: LawGains,
+) -> float:
+    """V^{M,N}(x), Eq. (5).
+
+    U + 1/(2K_theta)·sum_k [K_r(r_k-r0)² + r_dot_k² + r_k²(theta_dot_k-omega0)²].
+    """
+    rel = np.asarray(X, dtype=float) - np.asarray(X_vl, dtype=float)
+    r, theta, r_dot, th_dot = polar(rel, np.asarray(V, dtype=float) - np.asarray(V_vl, dtype=float))
+    kin = gains.K_r * (r - r0) ** 2 + r_dot**2 + r**2 * (th_dot - omega0) ** 2
+    return potential(theta, M, K) + float(kin.sum()) / (2.0 * gains.K_theta)
+
+
+def phase_spread(theta: ArrayLike) -> float:
+    """Largest angular distance (rad) of a phase from the team's circular mean."""
+    th = np.asarray(theta, dtype=float)
+    mean = math.atan2(float(np.sin(th).mean()), float(np.cos(th).mean()))
+    return float(np.max(np.abs(np.angle(np.exp(1j * (th - mean))))))

@@ -1,0 +1,209 @@
+"""One agent's whole decision per tick: phase manager -> controller -> anti-collision -> commands.
+
+Pure: the daemon (real MAVLink and Zenoh) and the lockstep simulator (in-process vehicles and
+an in-memory bus) both call ``AgentCore.step`` with the time and the states, and carry out the
+MAVLink commands it returns. Nothing here opens a socket or reads a clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from onboard import coordination as co
+from onboard.anticollision import avoidance_acceleration
+from onboard.commands import CommandBudget, GuidedCommand, acceleration_to_command
+from onboard.mission import Mission
+from onboard.phases import Decision, Flag, Kinematics, OperatorCommand, PeerState, Phase, PhaseManager
+
+# MAVLink numbers the core speaks (ArduPlane's; see DESIGN.md).
+CMD_DO_SET_MODE = 176
+CMD_DO_REPOSITION = 192
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_GUIDED_CHANGE_SPEED = 43000
+CMD_GUIDED_CHANGE_ALTITUDE = 43001
+CMD_GUIDED_CHANGE_HEADING = 43002
+FRAME_GLOBAL_INT = 5  # altitudes AMSL
+MODE_GUIDED = 15
+MODE_LOITER = 12
+MODE_RTL = 11
+MODE_TAKEOFF = 13
+
+
+@dataclass(frozen=True, slots=True)
+class MavCommand:
+    """A MAVLink command to put on the autopilot link (COMMAND_INT when ``is_int``)."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    is_int: bool = False
+    frame: int = FRAME_GLOBAL_INT
+
+
+def set_mode(mode: int) -> MavCommand:
+    return MavCommand(CMD_DO_SET_MODE, (1.0, float(mode), 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+@dataclass(frozen=True, slots=True)
+class OwnState:
+    """The agent's own state from its autopilot's telemetry (ENU about the mission origin)."""
+
+    t: float  # the autopilot's UNIX time, s
+    pos: tuple[float, float, float]
+    vel: tuple[float, float, float]
+    airspeed: float
+    mode: int
+    armed: bool
+    position_valid: bool = True
+    flying: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    decision: Decision
+    acc: np.ndarray  # coordination + anti-collision, ENU m/s²
+    avoid: np.ndarray  # the anti-collision part
+    command: GuidedCommand | None
+    actions: tuple[MavCommand, ...]
+    commanding: bool  # False while the core holds off (Phase 0, not in GUIDED)
+
+
+@dataclass
+class TakeoffSequencer:
+    """Phase 0 by the autopilot's own procedure: TAKEOFF mode, arm, climb, GUIDED to WP0."""
+
+    mission: Mission
+    sysid: int
+    retry_s: float = 1.5
+    climb_fraction: float = 0.7
+    wp0_radius: float = 20.0
+    state: str = "wait_position"
+    _last_try: float = -math.inf
+
+    def step(self, now: float, own: OwnState) -> tuple[list[MavCommand], bool]:
+        """Commands to send now, and whether Phase 0 is over (the aircraft is at WP0)."""
+        m = self.mission
+        layer = m.altitude_of(self.sysid)
+        if self.state == "wait_position":
+            if not own.position_valid:
+                return [], False
+            # Already airborne (a daemon restarted in flight): straight to WP0.
+            self.state = "goto_wp0" if own.armed and own.flying and own.pos[2] > 10.0 else "takeoff"
+        retry = now - self._last_try >= self.retry_s
+        out: list[MavCommand] = []
+        if self.state == "takeoff":
+            if own.armed and own.mode == MODE_TAKEOFF:
+                self.state = "climb"
+            elif retry:
+                self._last_try = now
+                if own.mode != MODE_TAKEOFF:
+                    out.append(set_mode(MODE_TAKEOFF))
+                else:
+                    out.append(MavCommand(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)))
+        if self.state == "climb" and own.pos[2] >= self.climb_fraction * min(layer, 50.0):
+            self.state = "goto_wp0"
+            self._last_try = -math.inf
+            retry = True
+        if self.state == "goto_wp0":
+            if own.mode == MODE_GUIDED and self._last_try > -math.inf:
+                wp0 = m.waiting.wp0
+                # The autopilot circles WP0 at R0 once there: arriving on that circle is arriving.
+                reach = m.waiting.R0 + self.wp0_radius
+                if math.hypot(own.pos[0] - wp0.east, own.pos[1] - wp0.north) <= reach:
+                    self.state = "done"
+            elif retry:
+                self._last_try = now
+                wp0 = m.waiting.wp0
+                lat, lon, _ = m.origin.to_geodetic(wp0.east, wp0.north, 0.0)
+                ccw = 1.0 if m.waiting.direction > 0 else 0.0
+                out.append(MavCommand(
+                    CMD_DO_REPOSITION, (-1.0, 1.0, m.waiting.R0, ccw, lat, lon, m.origin.alt + layer),
+                    is_int=True, frame=FRAME_GLOBAL_INT,
+                ))
+        return out, self.state == "done"
+
+
+@dataclass
+class AgentCore:
+    """The daemon's core for one agent, also run verbatim by the lockstep simulator."""
+
+    mission: Mission
+    sysid: int
+    manager: PhaseManager = field(init=False)
+    sequencer: TakeoffSequencer = field(init=False)
+    budget: CommandBudget = field(init=False)
+    _last_mode: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.sysid not in self.mission.team.sysids:
+            raise ValueError(f"sysid {self.sysid} is not in team.sysids {list(self.mission.team.sysids)}")
+        self.manager = PhaseManager(self.mission, self.sysid)
+        self.sequencer = TakeoffSequencer(self.mission, self.sysid)
+        self.budget = CommandBudget(self.mission.autopilot)
+
+    def step(
+        self, now: float, own: OwnState, peers: list[PeerState],
+        command: OperatorCommand | None = None,
+    ) -> Tick:
+        m = self.mission
+        actions: list[MavCommand] = []
+        takeoff_done = False
+        if self.manager.phase == Phase.TAKEOFF:
+            acts, takeoff_done = self.sequencer.step(now, own)
+            actions.extend(acts)
+        if own.mode != self._last_mode:
+            self.budget.reset()  # a mode change clears ArduPlane's GUIDED overrides
+            self._last_mode = own.mode
+        kin = Kinematics(own.pos, own.vel)
+        d = self.manager.step(now, kin, peers, command, takeoff_done)
+        zero = np.zeros(2)
+        if d.phase == Phase.TAKEOFF or own.mode != MODE_GUIDED or not own.position_valid:
+            # Not ours to fly: Phase 0 is the autopilot's, and a pilot's or a failsafe's mode
+            # change is respected rather than fought.
+            flags = d.flags | (Flag.HOLD if d.phase != Phase.TAKEOFF else 0)
+            d = _replace_flags(d, flags)
+            return Tick(d, zero, zero, None, tuple(actions), False)
+
+        s = d.setting
+        k = s.members.index(self.sysid)
+        K = co.pattern_gains(s.M, m.gains.K_pattern)
+        constraint = None
+        if s.constraint is not None:
+            constraint = (s.members.index(s.constraint[0]), s.constraint[1])
+        acc = co.accelerations(
+            d.team_pos, d.team_vel, d.vl.pos, d.vl.vel, d.vl.acc, M=s.M, K=K, r0=s.r0,
+            omega0=s.omega0, gains=m.gains, constraint=constraint, simplified=m.gains.simplified,
+            agents=[k],
+        )[0]
+        others = [
+            tuple(p.kin.pos[i] + p.kin.vel[i] * p.age for i in range(3))
+            for p in peers if p.age <= m.peers.timeout and p.sysid != self.sysid
+        ]
+        avoid = (
+            avoidance_acceleration(own.pos, np.array(others), m.safety.radius, m.safety.gain)
+            if others else zero
+        )
+        total = acc + avoid
+        cmd = acceleration_to_command(
+            total, own.vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope, m.autopilot
+        )
+        for kind in self.budget.due(cmd, now):
+            actions.append(guided_command(kind, cmd))
+        return Tick(d, total, avoid, cmd, tuple(actions), True)
+
+
+def guided_command(kind: str, cmd: GuidedCommand) -> MavCommand:
+    """ArduPlane's GUIDED_CHANGE_* for one kind of setpoint (altitude AMSL, rate 0)."""
+    if kind == "airspeed":
+        return MavCommand(CMD_GUIDED_CHANGE_SPEED, (0.0, cmd.airspeed, 0.0, 0, 0, 0, 0))
+    if kind == "course":
+        return MavCommand(CMD_GUIDED_CHANGE_HEADING, (0.0, cmd.course_deg % 360.0, cmd.lateral_accel, 0, 0, 0, 0))
+    # DESIGN.md: a nonzero rate only creeps on ArduPlane; 0 climbs at the TECS limit.
+    return MavCommand(CMD_GUIDED_CHANGE_ALTITUDE, (0.0, 0.0, 0.0, 0, 0, 0, cmd.altitude),
+                      is_int=True, frame=FRAME_GLOBAL_INT)
+
+
+def _replace_flags(d: Decision, flags: int) -> Decision:
+    return replace(d, flags=int(flags))

@@ -1,0 +1,101 @@
+"""Virtual-leader guidance: what the VL does in each phase (Table I, row "VL motion").
+
+Phases 1-2: a fixed beacon X_c (no motion). Phase 3: the VL, at the team's centre of mass,
+circles the waiting circle (u_d of Eq. 9/14). Phase 4: the VL leaves the circle at X_d and
+tracks WP1, WP2, ... Pure functions of states and settings.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from onboard.coordination import Array, PlainGains, accelerations
+
+
+@dataclass(frozen=True, slots=True)
+class VirtualLeader:
+    """The VL's position, velocity and acceleration (the feed-forward of Eqs. 3/9)."""
+
+    pos: Array
+    vel: Array
+    acc: Array
+
+
+def beacon(center: ArrayLike) -> VirtualLeader:
+    """The fixed beacon X_c of Phases 1-2: no motion."""
+    return VirtualLeader(np.asarray(center, dtype=float), np.zeros(2), np.zeros(2))
+
+
+def circling_acceleration(
+    pos: ArrayLike, vel: ArrayLike, center: ArrayLike, R0: float, omega0: float,
+    K_r: float, K_v: float,
+) -> Array:
+    """u_d of Phase 3: drives a point onto the circle (center, R0) at angular speed omega0.
+
+    It is law (3) for a team of one about the fixed centre: the same limit cycle (4), with
+    K_r the radial stiffness and K_v both dampings (radial, and along-track through
+    K_thetadot = K_v·R0², a time constant of 1/K_v on the speed).
+    """
+    g = PlainGains(K_r=K_r, K_rdot=2.0 * math.sqrt(K_r), K_rtheta=0.0, K_theta=0.0,
+                   K_thetadot=K_v * R0 * R0, K_thetad=0.0)
+    return accelerations(
+        np.asarray(pos, dtype=float)[None, :], np.asarray(vel, dtype=float)[None, :],
+        center, np.zeros(2), np.zeros(2), M=1, K=[0.0], r0=R0, omega0=omega0, gains=g,
+    )[0]
+
+
+def waypoint_acceleration(pos: ArrayLike, vel: ArrayLike, target: ArrayLike, V0: float,
+                          K_v: float) -> Array:
+    """u_d of Phase 4: steer the VL's velocity to V0 towards the target waypoint."""
+    p = np.asarray(pos, dtype=float)
+    d = np.asarray(target, dtype=float) - p
+    dist = float(np.hypot(d[0], d[1]))
+    desired = d / dist * V0 if dist > 1e-6 else np.zeros(2)
+    return K_v * (desired - np.asarray(vel, dtype=float))
+
+
+def departure_point(center: ArrayLike, R0: float, direction: float, wp1: ArrayLike) -> Array:
+    """X_d: the point of the circle whose tangent, in the circling direction, passes through WP1.
+
+    With WP1 at distance D > R0 from the centre in direction phi, the tangent points are at
+    phi ± acos(R0/D); counter-clockwise circling (direction +1) leaves from phi - acos(R0/D).
+    """
+    c = np.asarray(center, dtype=float)
+    w = np.asarray(wp1, dtype=float) - c
+    D = float(np.hypot(w[0], w[1]))
+    if D <= R0:
+        raise ValueError(f"WP1 is {D:.1f} m from the centre, not outside R0 = {R0}")
+    phi = math.atan2(w[1], w[0]) - direction * math.acos(R0 / D)
+    return c + R0 * np.array([math.cos(phi), math.sin(phi)])
+
+
+def arc_to(center: ArrayLike, pos: ArrayLike, target: ArrayLike, direction: float) -> float:
+    """Angle (rad, in [0, 2pi)) still to fly along the circle from pos to target."""
+    c = np.asarray(center, dtype=float)
+    a = math.atan2(pos[1] - c[1], pos[0] - c[0])
+    b = math.atan2(target[1] - c[1], target[0] - c[0])
+    return (direction * (b - a)) % (2.0 * math.pi)
+
+
+@dataclass(frozen=True, slots=True)
+class RouteProgress:
+    """Which waypoint the VL tracks, and whether the route is done."""
+
+    index: int
+    done: bool
+
+
+def route_progress(vl_pos: ArrayLike, waypoints: list[tuple[float, float]] | tuple, index: int,
+                   acceptance_radius: float) -> RouteProgress:
+    """Advance to the next waypoint once the VL is within the acceptance radius of the current."""
+    n = len(waypoints)
+    if index >= n:
+        return RouteProgress(n, True)
+    wp = waypoints[index]
+    if math.hypot(vl_pos[0] - wp[0], vl_pos[1] - wp[1]) <= acceptance_radius:
+        index += 1
+    return RouteProgress(index, index >= n)

@@ -1,0 +1,442 @@
+"""The mission file: one TOML document describing the team, the circle, the route and the gains.
+
+Loaded into frozen dataclasses; every refusal names the offending key and value, so an operator
+learns what to fix before anything flies. Positions are metres east/north of the mission's
+origin (the local ENU frame every agent shares), or latitude/longitude in degrees.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import pymap3d
+
+G = 9.80665
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be flown; the message names the key and the value."""
+
+
+@dataclass(frozen=True, slots=True)
+class Point:
+    """A horizontal point in the mission's local frame (metres east and north of the origin)."""
+
+    east: float
+    north: float
+
+    def as_tuple(self) -> tuple[float, float]:
+        return (self.east, self.north)
+
+
+@dataclass(frozen=True, slots=True)
+class Origin:
+    """Origin of the shared local ENU frame: latitude, longitude (deg) and altitude AMSL (m)."""
+
+    lat: float
+    lon: float
+    alt: float = 0.0
+
+    def to_enu(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+        e, n, u = pymap3d.geodetic2enu(lat, lon, alt, self.lat, self.lon, self.alt)
+        return (float(e), float(n), float(u))
+
+    def to_geodetic(self, east: float, north: float, up: float) -> tuple[float, float, float]:
+        lat, lon, alt = pymap3d.enu2geodetic(east, north, up, self.lat, self.lon, self.alt)
+        return (float(lat), float(lon), float(alt))
+
+
+@dataclass(frozen=True, slots=True)
+class Team:
+    """Who flies: the swarm's name (its Zenoh key prefix) and the autopilots' system ids."""
+
+    name: str
+    sysids: tuple[int, ...]
+
+    @property
+    def n(self) -> int:
+        return len(self.sysids)
+
+
+@dataclass(frozen=True, slots=True)
+class Envelope:
+    """What the airframe can do; every command stays inside it."""
+
+    airspeed_min: float = 10.0
+    airspeed_max: float = 22.0
+    max_bank_deg: float = 35.0
+    max_climb: float = 4.0
+    max_sink: float = 4.0
+
+    @property
+    def max_lateral_accel(self) -> float:
+        """Lateral acceleration of a coordinated turn at the bank limit, g·tan(bank)."""
+        return G * math.tan(math.radians(self.max_bank_deg))
+
+    def max_turn_rate(self, speed: float) -> float:
+        """Turn rate (rad/s) at the bank limit: g·tan(bank)/V."""
+        return self.max_lateral_accel / max(speed, 1e-3)
+
+
+@dataclass(frozen=True, slots=True)
+class Altitudes:
+    """Each agent holds its own layer: base + step·(index of its sysid in the team list)."""
+
+    base: float = 60.0
+    step: float = 20.0
+
+
+@dataclass(frozen=True, slots=True)
+class Waiting:
+    """Phases 1-2: the waiting circle about the beacon X_c (Table I, columns 1-2)."""
+
+    center: Point
+    R0: float
+    omega0: float
+    wp0: Point
+    M: int | None = None  # None: the splay, M = N
+
+    @property
+    def V0(self) -> float:
+        """Nominal speed on the circle, |omega0|·R0."""
+        return abs(self.omega0) * self.R0
+
+    @property
+    def direction(self) -> float:
+        """+1 for counter-clockwise circling, -1 for clockwise."""
+        return 1.0 if self.omega0 > 0 else -1.0
+
+
+@dataclass(frozen=True, slots=True)
+class Formation:
+    """Phases 3-4: formation distance d0 and the phase constraint (Cor. 2.4)."""
+
+    d0: float = 30.0
+    constraint_bearing_deg: float | None = 0.0  # compass bearing from the VL; None: no constraint
+
+    @property
+    def theta_d(self) -> float | None:
+        """The constraint as a math angle in the ENU frame (0 = east, pi/2 = north)."""
+        if self.constraint_bearing_deg is None:
+            return None
+        return math.radians(90.0 - self.constraint_bearing_deg)
+
+
+@dataclass(frozen=True, slots=True)
+class Route:
+    """Phase 4: the waypoints WP1, WP2, ... tracked by the virtual leader."""
+
+    waypoints: tuple[Point, ...]
+    acceptance_radius: float = 25.0
+
+
+@dataclass(frozen=True, slots=True)
+class Gains:
+    """Controller gains, in the paper's names (Eq. 3, Section IV-B).
+
+    The paper printed K_theta = 0.175 with u_theta divided by r; we fly K_theta scaled by V0²
+    (0.175·15² ≈ 39), which gives splay in tens of seconds instead of tens of minutes.
+    """
+
+    K_r: float = 0.15
+    K_rdot: float = 1.0
+    K_rtheta: float = 0.0
+    K_theta: float = 39.0
+    K_thetadot: float = 4.0
+    K_thetad: float = 39.0
+    K_pattern: float = 1.0  # |K_m| of the potential: K_m > 0 for m < M, K_M < 0 (Thm 2.1)
+    simplified: bool = True  # the flight-simplified law of Section IV-B
+    K_vl_r: float = 0.05  # VL circling guidance (u_d of Phase 3): radial stiffness
+    K_vl_v: float = 0.3  # VL guidance: velocity tracking (Phases 3 and 4)
+
+
+@dataclass(frozen=True, slots=True)
+class Safety:
+    """Anti-collision by an artificial potential on 3-D distance (Section III-B)."""
+
+    radius: float = 15.0  # active only inside this 3-D distance
+    gain: float = 60.0
+    min_separation: float = 8.0  # the safety distance a flight is judged against
+
+
+@dataclass(frozen=True, slots=True)
+class Transitions:
+    """Thresholds of the phase manager."""
+
+    radius_tol: float = 5.0  # |r - r0| of every member, m
+    potential_eps: float = 0.005  # U - U* below this
+    dwell_s: float = 5.0  # criteria held this long
+    sync_spread_deg: float = 12.0  # max phase distance from the team's mean in Phase 2
+    xd_tol_deg: float = 10.0  # VL within this arc of X_d
+    formation_tol: float = 3.0  # |r - r0| of every member before leaving at X_d, m
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotLink:
+    """How accelerations become GUIDED commands, and how often they may be sent."""
+
+    tau_speed: float = 3.0  # s, airspeed response time the conversion assumes
+    tau_course: float = 2.5  # s, course response time (ArduPlane heading hold)
+    deadband_speed: float = 0.2  # m/s
+    deadband_course_deg: float = 1.0
+    deadband_alt: float = 0.5  # m
+    max_commands_per_s: float = 15.0  # link budget for all three commands together
+    telemetry_timeout: float = 2.0  # s without telemetry: stop commanding
+
+
+@dataclass(frozen=True, slots=True)
+class PeerSettings:
+    """The peer link: publication rate and when a silent peer is gone."""
+
+    rate_hz: float = 10.0
+    timeout: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class Mission:
+    """A whole mission file."""
+
+    team: Team
+    origin: Origin
+    waiting: Waiting
+    route: Route
+    envelope: Envelope = field(default_factory=Envelope)
+    altitudes: Altitudes = field(default_factory=Altitudes)
+    formation: Formation = field(default_factory=Formation)
+    gains: Gains = field(default_factory=Gains)
+    safety: Safety = field(default_factory=Safety)
+    transitions: Transitions = field(default_factory=Transitions)
+    autopilot: AutopilotLink = field(default_factory=AutopilotLink)
+    peers: PeerSettings = field(default_factory=PeerSettings)
+
+    @property
+    def V0(self) -> float:
+        return self.waiting.V0
+
+    def altitude_of(self, sysid: int) -> float:
+        """The altitude layer (m above the origin) that `sysid` holds for the whole flight."""
+        return self.altitudes.base + self.altitudes.step * self.team.sysids.index(sysid)
+
+    def formation_radius(self, n: int) -> float:
+        """r0 of Phases 3-4, d0 / (2 sin(pi/N)) (Table I); 0 for a team of one."""
+        return self.formation.d0 / (2.0 * math.sin(math.pi / n)) if n > 1 else 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+
+
+def load(path: str | Path) -> Mission:
+    """Read and validate a mission file; raises MissionError naming the problem."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise MissionError(f"cannot read mission file {str(p)!r}: {exc.strerror}") from None
+    return loads(text, source=str(p))
+
+
+def loads(text: str, source: str = "<mission>") -> Mission:
+    """Validate a mission given as TOML text."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MissionError(f"{source}: not valid TOML: {exc}") from None
+    try:
+        return _build(doc)
+    except MissionError as exc:
+        raise MissionError(f"{source}: {exc}") from None
+
+
+_SECTIONS = {
+    "team", "origin", "waiting", "route", "envelope", "altitudes", "formation", "gains",
+    "safety", "transitions", "autopilot", "peers",
+}
+
+
+def _build(doc: dict[str, Any]) -> Mission:
+    _no_unknown(doc, _SECTIONS, "")
+    for required in ("team", "origin", "waiting", "route"):
+        if required not in doc:
+            raise MissionError(f"missing section [{required}]")
+    origin = _dataclass(Origin, _table(doc, "origin"), "origin")
+    if not (-90 <= origin.lat <= 90 and -180 <= origin.lon <= 180):
+        raise MissionError(f"origin = ({origin.lat}, {origin.lon}): latitude/longitude out of range")
+    team_t = _table(doc, "team")
+    _no_unknown(team_t, {"name", "sysids"}, "team")
+    name = team_t.get("name", "vlswarm")
+    if not isinstance(name, str) or not name or any(c in name for c in "/*?$# "):
+        raise MissionError(f"team.name = {name!r}: a non-empty name without '/*?$#' or spaces")
+    sysids = team_t.get("sysids")
+    if not isinstance(sysids, list) or not sysids:
+        raise MissionError(f"team.sysids = {sysids!r}: a non-empty list of system ids")
+    for s in sysids:
+        if not isinstance(s, int) or isinstance(s, bool) or not 1 <= s <= 254:
+            raise MissionError(f"team.sysids: {s!r} is not a system id in 1..254")
+    if len(set(sysids)) != len(sysids):
+        raise MissionError(f"team.sysids = {sysids!r}: duplicate system id")
+    team = Team(name=name, sysids=tuple(sysids))
+
+    envelope = _dataclass(Envelope, doc.get("envelope", {}), "envelope")
+    _positive(envelope, "envelope", ("airspeed_min", "airspeed_max", "max_climb", "max_sink"))
+    if envelope.airspeed_max <= envelope.airspeed_min:
+        raise MissionError(
+            f"envelope.airspeed_max = {envelope.airspeed_max}: must exceed airspeed_min "
+            f"= {envelope.airspeed_min}"
+        )
+    if not 5.0 <= envelope.max_bank_deg <= 75.0:
+        raise MissionError(f"envelope.max_bank_deg = {envelope.max_bank_deg}: outside 5..75")
+
+    w = dict(_table(doc, "waiting"))
+    _no_unknown(w, {f.name for f in fields(Waiting)}, "waiting")
+    for req in ("center", "R0", "omega0"):
+        if req not in w:
+            raise MissionError(f"waiting.{req} is required")
+    center = _point(w["center"], "waiting.center", origin)
+    R0 = _number(w["R0"], "waiting.R0")
+    if R0 <= 0:
+        raise MissionError(f"waiting.R0 = {R0}: the circling radius must be positive")
+    omega0 = _number(w["omega0"], "waiting.omega0")
+    if omega0 == 0:
+        raise MissionError("waiting.omega0 = 0: the waiting circle needs a circling speed")
+    wp0 = (
+        _point(w["wp0"], "waiting.wp0", origin)
+        if "wp0" in w
+        else Point(center.east, center.north - R0)
+    )
+    M = w.get("M")
+    if M is not None and (not isinstance(M, int) or isinstance(M, bool) or M < 1 or team.n % M):
+        raise MissionError(f"waiting.M = {M!r}: must be a divisor of N = {team.n} (the team's size)")
+    waiting = Waiting(center=center, R0=R0, omega0=omega0, wp0=wp0, M=M)
+    V0 = waiting.V0
+    if not envelope.airspeed_min <= V0 <= envelope.airspeed_max:
+        raise MissionError(
+            f"waiting.omega0 = {omega0}, waiting.R0 = {R0}: V0 = {V0:.1f} m/s is outside the "
+            f"envelope {envelope.airspeed_min}..{envelope.airspeed_max} m/s"
+        )
+    turn_needed = V0 * abs(omega0)
+    if turn_needed > 0.8 * envelope.max_lateral_accel:
+        raise MissionError(
+            f"waiting.R0 = {R0}: circling at V0 = {V0:.1f} m/s needs {turn_needed:.1f} m/s² of "
+            f"lateral acceleration, more than 80 % of the bank limit allows"
+        )
+
+    r = dict(_table(doc, "route"))
+    _no_unknown(r, {"waypoints", "acceptance_radius"}, "route")
+    wps = r.get("waypoints")
+    if not isinstance(wps, list) or not wps:
+        raise MissionError(f"route.waypoints = {wps!r}: at least one waypoint is required")
+    points = tuple(_point(p, f"route.waypoints[{i}]", origin) for i, p in enumerate(wps))
+    acc = _number(r.get("acceptance_radius", Route.acceptance_radius), "route.acceptance_radius")
+    if acc <= 0:
+        raise MissionError(f"route.acceptance_radius = {acc}: must be positive")
+    d1 = math.dist(points[0].as_tuple(), center.as_tuple())
+    if d1 <= R0:
+        raise MissionError(
+            f"route.waypoints[0] is {d1:.0f} m from the circle's centre, inside R0 = {R0}: the "
+            "departure point X_d needs WP1 outside the waiting circle"
+        )
+    route = Route(waypoints=points, acceptance_radius=acc)
+
+    altitudes = _dataclass(Altitudes, doc.get("altitudes", {}), "altitudes")
+    if altitudes.base <= 0:
+        raise MissionError(f"altitudes.base = {altitudes.base}: must be above the origin")
+    if altitudes.step < 0:
+        raise MissionError(f"altitudes.step = {altitudes.step}: must not be negative")
+    formation = _dataclass(Formation, doc.get("formation", {}), "formation")
+    if formation.d0 <= 0:
+        raise MissionError(f"formation.d0 = {formation.d0}: the formation distance must be positive")
+    gains = _dataclass(Gains, doc.get("gains", {}), "gains")
+    for g in fields(Gains):
+        v = getattr(gains, g.name)
+        if isinstance(v, float) and v < 0:
+            raise MissionError(f"gains.{g.name} = {v}: gains must not be negative")
+    for g in ("K_r", "K_rdot", "K_theta", "K_pattern"):
+        if getattr(gains, g) <= 0:
+            raise MissionError(f"gains.{g} = {getattr(gains, g)}: must be positive (Theorem 2.2)")
+    safety = _dataclass(Safety, doc.get("safety", {}), "safety")
+    _positive(safety, "safety", ("radius", "gain", "min_separation"))
+    if safety.min_separation >= safety.radius:
+        raise MissionError(
+            f"safety.min_separation = {safety.min_separation}: must be below safety.radius = "
+            f"{safety.radius}, where anti-collision starts acting"
+        )
+    transitions = _dataclass(Transitions, doc.get("transitions", {}), "transitions")
+    _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions)))
+    autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
+    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
+    peers = _dataclass(PeerSettings, doc.get("peers", {}), "peers")
+    _positive(peers, "peers", ("rate_hz", "timeout"))
+    return Mission(
+        team=team, origin=origin, waiting=waiting, route=route, envelope=envelope,
+        altitudes=altitudes, formation=formation, gains=gains, safety=safety,
+        transitions=transitions, autopilot=autopilot, peers=peers,
+    )
+
+
+def _table(doc: dict[str, Any], key: str) -> dict[str, Any]:
+    t = doc.get(key, {})
+    if not isinstance(t, dict):
+        raise MissionError(f"{key} = {t!r}: expected a table [{key}]")
+    return t
+
+
+def _no_unknown(t: dict[str, Any], allowed: set[str], where: str) -> None:
+    for k in t:
+        if k not in allowed:
+            name = f"{where}.{k}" if where else k
+            raise MissionError(f"unknown key {name!r} (known: {', '.join(sorted(allowed))})")
+
+
+def _number(v: Any, key: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise MissionError(f"{key} = {v!r}: expected a finite number")
+    return float(v)
+
+
+def _point(v: Any, key: str, origin: Origin) -> Point:
+    if not isinstance(v, dict):
+        raise MissionError(f"{key} = {v!r}: expected {{east = .., north = ..}} or {{lat = .., lon = ..}}")
+    keys = set(v)
+    if keys == {"east", "north"}:
+        return Point(_number(v["east"], f"{key}.east"), _number(v["north"], f"{key}.north"))
+    if keys == {"lat", "lon"}:
+        lat, lon = _number(v["lat"], f"{key}.lat"), _number(v["lon"], f"{key}.lon")
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise MissionError(f"{key} = {v!r}: latitude/longitude out of range")
+        e, n, _ = origin.to_enu(lat, lon, origin.alt)
+        return Point(e, n)
+    raise MissionError(f"{key} = {v!r}: expected {{east = .., north = ..}} or {{lat = .., lon = ..}}")
+
+
+def _dataclass(cls: type, t: Any, where: str) -> Any:
+    if not isinstance(t, dict):
+        raise MissionError(f"{where} = {t!r}: expected a table [{where}]")
+    known = {f.name: f for f in fields(cls)}
+    _no_unknown(t, set(known), where)
+    kwargs: dict[str, Any] = {}
+    for k, v in t.items():
+        default = known[k].default
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise MissionError(f"{where}.{k} = {v!r}: expected true or false")
+            kwargs[k] = v
+        elif k == "constraint_bearing_deg" and v is False:
+            kwargs[k] = None  # `false` disables the phase constraint
+        else:
+            kwargs[k] = _number(v, f"{where}.{k}")
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise MissionError(f"[{where}]: {exc}") from None
+
+
+def _positive(obj: Any, where: str, names: tuple[str, ...]) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if v <= 0:
+            raise MissionError(f"{where}.{n} = {v}: must be positive")

@@ -1,0 +1,337 @@
+"""The phase manager (Section III-A, Table I) as a pure state machine.
+
+Inputs each tick: the time, the agent's own position/velocity, its peers' last states with their
+ages, and an operator command if one arrived. Outputs: the phase, the command epoch, the flags
+the agent publishes, and the controller setting of Table I for the live team.
+
+What we add to the paper, which assumed ideal all-to-all links:
+- phase changes are monotone within a command epoch and agreed: an agent adopts a later phase
+  seen in a peer's (authenticated) state of the same epoch, and adopts a newer epoch seen in a
+  peer's state as if it had received the command itself, so none is left behind;
+- an agent advances on its own criteria only when no live member is behind it, so no agent
+  runs more than one phase ahead of any live peer;
+- N and M follow the live membership (peers heard within the timeout, on the circle or
+  beyond): a member lost in any phase leaves the others re-forming with N-1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum, IntFlag
+
+import numpy as np
+
+from onboard import coordination as co
+from onboard import guidance
+from onboard.mission import Mission
+
+
+class Phase(IntEnum):
+    TAKEOFF = 0
+    WAIT = 1
+    TRANSITION = 2
+    FORMATION = 3
+    MISSION = 4
+
+
+class Flag(IntFlag):
+    """Bits of the published flags; bits 8-15 carry the route's waypoint index."""
+
+    ON_CIRCLE = 1  # own |r - r0| within the radius tolerance
+    PATTERN = 2  # the team's potential within epsilon of the pattern minimum U*
+    READY = 4  # Phase 1 criteria held for the dwell time: ready for `go`
+    SYNCED = 8  # Phase 2 criteria held
+    FORMED = 16  # Phase 3 formation held
+    COMPLETE = 32  # the route is flown
+    ALONE = 64  # no live peer
+    HOLD = 128  # the daemon holds (failsafe): not commanding
+
+
+WP_SHIFT = 8
+
+
+class CommandKind(IntEnum):
+    GO = 1
+    ABORT = 2
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorCommand:
+    kind: CommandKind
+    epoch: int
+
+
+@dataclass(frozen=True, slots=True)
+class Kinematics:
+    """A position (ENU m about the mission origin) and velocity (ENU m/s)."""
+
+    pos: tuple[float, float, float]
+    vel: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class PeerState:
+    """A peer's last state as the peer link delivers it."""
+
+    sysid: int
+    kin: Kinematics
+    phase: int
+    epoch: int
+    flags: int
+    age: float  # s since the peer produced it
+
+
+@dataclass(frozen=True, slots=True)
+class Setting:
+    """Table I for the live team: which law, which pattern, which circle, which VL."""
+
+    phase: int
+    members: tuple[int, ...]  # sysids of the live team, sorted; the agent's own among them
+    M: int
+    r0: float
+    omega0: float
+    vl: str  # "beacon" (X_c) or "centroid" (Eq. 8)
+    vl_motion: str  # "none", "circling" or "waypoints"
+    constraint: tuple[int, float] | None  # (sysid j, theta_d) of Corollary 2.4
+
+    @property
+    def N(self) -> int:
+        return len(self.members)
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    phase: int
+    epoch: int
+    flags: int
+    wp_index: int
+    setting: Setting
+    vl: guidance.VirtualLeader
+    team_pos: np.ndarray  # (N, 2) positions of the members in setting.members order
+    team_vel: np.ndarray
+    potential: float
+    potential_min: float
+    events: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class _View:
+    setting: Setting
+    X: np.ndarray
+    V: np.ndarray
+    vl: guidance.VirtualLeader
+    r: np.ndarray
+    theta: np.ndarray
+    U: float
+    U_star: float
+    k: int  # this agent's index in setting.members
+
+
+@dataclass
+class _Timers:
+    ready_since: float | None = None
+    synced_since: float | None = None
+    formed_since: float | None = None
+
+
+@dataclass
+class PhaseManager:
+    """One agent's phase manager. Call ``step`` every control tick."""
+
+    mission: Mission
+    sysid: int
+    phase: int = Phase.TAKEOFF
+    epoch: int = 0
+    wp_index: int = 0
+    _timers: _Timers = field(default_factory=_Timers)
+    _x_d: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        w = self.mission.waiting
+        xd = guidance.departure_point(w.center.as_tuple(), w.R0, w.direction,
+                                      self.mission.route.waypoints[0].as_tuple())
+        self._x_d = (float(xd[0]), float(xd[1]))
+
+    def step(
+        self,
+        now: float,
+        own: Kinematics,
+        peers: list[PeerState],
+        command: OperatorCommand | None = None,
+        takeoff_done: bool = False,
+    ) -> Decision:
+        m = self.mission
+        events: list[str] = []
+        live = [p for p in peers if p.age <= m.peers.timeout and p.sysid != self.sysid]
+
+        # 1. Operator command with a fresh epoch.
+        if command is not None and command.epoch > self.epoch:
+            self._new_epoch(command.epoch, command.kind, events, "operator")
+        # 2. A newer epoch seen in a peer's state: follow it as if commanded.
+        newest = max(live, key=lambda p: p.epoch, default=None)
+        if newest is not None and newest.epoch > self.epoch:
+            kind = CommandKind.GO if newest.phase >= Phase.TRANSITION else CommandKind.ABORT
+            self._new_epoch(newest.epoch, kind, events, f"peer {newest.sysid}")
+        # 3. Phase 0 ends by the autopilot's own procedure (the daemon says when).
+        if self.phase == Phase.TAKEOFF and takeoff_done:
+            self._enter(Phase.WAIT, events, "at WP0")
+        # 4. A later phase of a peer in the same epoch is adopted (monotone, agreed).
+        if self.phase >= Phase.WAIT:
+            same = [p for p in live if p.epoch == self.epoch]
+            ahead = max((p.phase for p in same), default=self.phase)
+            if ahead > self.phase:
+                self._enter(ahead, events, "adopted from a peer")
+            if self.phase == Phase.MISSION:
+                wps = [p.flags >> WP_SHIFT for p in same if p.phase == Phase.MISSION]
+                self.wp_index = max([self.wp_index, *wps])
+
+        members = [p for p in live if p.phase >= Phase.WAIT] if self.phase >= Phase.WAIT else []
+        entered = self.phase
+        v = self._view(own, members)
+        flags = self._criteria(now, v, members, events)
+        if self.phase != entered:  # a transition in this tick: Table I of the new phase
+            v = self._view(own, members)
+            flags = (flags & (Flag.READY | Flag.SYNCED | Flag.FORMED)) | self._criteria(
+                now, v, members, events
+            )
+        if self.phase >= Phase.WAIT and not members:
+            flags |= Flag.ALONE
+        flags |= min(self.wp_index, 255) << WP_SHIFT
+        return Decision(
+            phase=self.phase, epoch=self.epoch, flags=int(flags), wp_index=self.wp_index,
+            setting=v.setting, vl=v.vl, team_pos=v.X, team_vel=v.V, potential=v.U,
+            potential_min=v.U_star, events=tuple(events),
+        )
+
+    def _view(self, own: Kinematics, members: list[PeerState]) -> _View:
+        setting = self.setting(sorted([self.sysid, *(p.sysid for p in members)]))
+        pos = {self.sysid: own}
+        for p in members:
+            # Peers' states are `age` old: extrapolate along their velocity.
+            px, py, pz = p.kin.pos
+            vx, vy, vz = p.kin.vel
+            pos[p.sysid] = Kinematics((px + vx * p.age, py + vy * p.age, pz + vz * p.age), p.kin.vel)
+        X = np.array([pos[s].pos[:2] for s in setting.members], dtype=float)
+        V = np.array([pos[s].vel[:2] for s in setting.members], dtype=float)
+        vl = self._virtual_leader(setting, X, V)
+        r, theta, _, _ = co.polar(X - vl.pos, V - vl.vel)
+        K = co.pattern_gains(setting.M, self.mission.gains.K_pattern)
+        U = co.potential(theta, setting.M, K)
+        U_star = co.pattern_minimum(setting.N, setting.M, K)
+        return _View(setting, X, V, vl, r, theta, U, U_star, setting.members.index(self.sysid))
+
+    def _criteria(self, now: float, v: _View, members: list[PeerState], events: list[str]) -> int:
+        """Flags of this tick, and the transitions whose criteria hold."""
+        m = self.mission
+        t = m.transitions
+        r, theta, k, setting = v.r, v.theta, v.k, v.setting
+        flags = 0
+        if self.phase >= Phase.WAIT:
+            if abs(r[k] - setting.r0) <= t.radius_tol:
+                flags |= Flag.ON_CIRCLE
+            if v.U - v.U_star <= t.potential_eps:
+                flags |= Flag.PATTERN
+        behind = any(p.phase < self.phase for p in members if p.epoch == self.epoch)
+        tm = self._timers
+        if self.phase == Phase.WAIT:
+            ok = bool(flags & Flag.ON_CIRCLE and flags & Flag.PATTERN)
+            tm.ready_since = _held(tm.ready_since, ok, now)
+            if ok and now - tm.ready_since >= t.dwell_s:
+                flags |= Flag.READY
+        elif self.phase == Phase.TRANSITION:
+            ok = bool(
+                np.all(np.abs(r - setting.r0) <= t.radius_tol)
+                and co.phase_spread(theta) <= math.radians(t.sync_spread_deg)
+            )
+            tm.synced_since = _held(tm.synced_since, ok, now)
+            if ok and now - tm.synced_since >= t.dwell_s:
+                flags |= Flag.SYNCED
+                if not behind:
+                    self._enter(Phase.FORMATION, events, "synchronized")
+        elif self.phase == Phase.FORMATION:
+            ok = bool(np.all(np.abs(r - setting.r0) <= t.formation_tol) and flags & Flag.PATTERN)
+            tm.formed_since = _held(tm.formed_since, ok, now)
+            if ok and now - tm.formed_since >= t.dwell_s:
+                flags |= Flag.FORMED
+                arc = guidance.arc_to(m.waiting.center.as_tuple(), v.vl.pos, self._x_d,
+                                      m.waiting.direction)
+                if min(arc, 2 * math.pi - arc) <= math.radians(t.xd_tol_deg) and not behind:
+                    self._enter(Phase.MISSION, events, "formation at X_d")
+        elif self.phase == Phase.MISSION:
+            wps = [w.as_tuple() for w in m.route.waypoints]
+            prog = guidance.route_progress(v.vl.pos, wps, self.wp_index, m.route.acceptance_radius)
+            if prog.index != self.wp_index:
+                events.append(f"waypoint {prog.index} reached")
+            self.wp_index = prog.index
+            if prog.done:
+                flags |= Flag.COMPLETE
+            if np.all(np.abs(r - setting.r0) <= t.formation_tol):
+                flags |= Flag.FORMED
+        return flags
+
+    def setting(self, members: list[int]) -> Setting:
+        """Table I for this agent's phase and the given live members."""
+        m = self.mission
+        N = len(members)
+        constraint = None
+        if self.phase >= Phase.FORMATION and m.formation.theta_d is not None:
+            constraint = (members[0], m.formation.theta_d)
+        if self.phase <= Phase.WAIT:
+            M = m.waiting.M if (m.waiting.M and N % m.waiting.M == 0) else N
+            return Setting(self.phase, tuple(members), M, m.waiting.R0, m.waiting.omega0,
+                           "beacon", "none", None)
+        if self.phase == Phase.TRANSITION:
+            return Setting(self.phase, tuple(members), 1, m.waiting.R0, m.waiting.omega0,
+                           "beacon", "none", None)
+        motion = "circling" if self.phase == Phase.FORMATION else "waypoints"
+        return Setting(self.phase, tuple(members), N, m.formation_radius(N), 0.0, "centroid",
+                       motion, constraint)
+
+    def _virtual_leader(self, s: Setting, X: np.ndarray, V: np.ndarray) -> guidance.VirtualLeader:
+        m = self.mission
+        if s.vl == "beacon":
+            return guidance.beacon(m.waiting.center.as_tuple())
+        pos, vel = co.centre_of_mass(X, V)
+        g = m.gains
+        if s.vl_motion == "circling":
+            u_d = guidance.circling_acceleration(
+                pos, vel, m.waiting.center.as_tuple(), m.waiting.R0, m.waiting.omega0,
+                g.K_vl_r, g.K_vl_v,
+            )
+        else:
+            wps = m.route.waypoints
+            if self.wp_index < len(wps):
+                u_d = guidance.waypoint_acceleration(
+                    pos, vel, wps[self.wp_index].as_tuple(), m.V0, g.K_vl_v
+                )
+            else:  # route flown: the team circles the last waypoint in formation
+                u_d = guidance.circling_acceleration(
+                    pos, vel, wps[-1].as_tuple(), m.waiting.R0, m.waiting.omega0,
+                    g.K_vl_r, g.K_vl_v,
+                )
+        return guidance.VirtualLeader(pos, vel, u_d)
+
+    def _new_epoch(self, epoch: int, kind: CommandKind, events: list[str], by: str) -> None:
+        self.epoch = epoch
+        if self.phase == Phase.TAKEOFF:
+            events.append(f"epoch {epoch} ({kind.name.lower()} from {by}) noted in take-off")
+            return
+        target = Phase.TRANSITION if kind == CommandKind.GO else Phase.WAIT
+        self.phase = Phase.WAIT  # an epoch restarts the phase sequence; go then lifts it to 2
+        self.wp_index = 0
+        self._timers = _Timers()
+        self._enter(target, events, f"{kind.name.lower()} (epoch {epoch}) from {by}")
+
+    def _enter(self, phase: int, events: list[str], why: str) -> None:
+        if phase == self.phase:
+            return
+        events.append(f"phase {self.phase} -> {phase}: {why}")
+        self.phase = int(phase)
+        self._timers = _Timers()
+
+
+def _held(since: float | None, ok: bool, now: float) -> float | None:
+    if not ok:
+        return None
+    return now if since is None else since
