@@ -88,7 +88,9 @@ class CommandBudget:
         self.link = link
         self.refresh_s = refresh_s
         self.sent = Sent()
-        self._tokens = link.max_commands_per_s
+        # At least one whole token fits, or a budget under 1/s would never send anything.
+        self._capacity = max(1.0, link.max_commands_per_s)
+        self._tokens = self._capacity
         self._t_last: float | None = None
 
     def due(self, cmd: GuidedCommand, now: float) -> list[str]:
@@ -96,7 +98,7 @@ class CommandBudget:
         link = self.link
         if self._t_last is not None:
             dt = max(0.0, now - self._t_last)
-            self._tokens = min(link.max_commands_per_s, self._tokens + dt * link.max_commands_per_s)
+            self._tokens = min(self._capacity, self._tokens + dt * link.max_commands_per_s)
         self._t_last = now
         s = self.sent
         wants: list[tuple[float, str]] = []

@@ -102,7 +102,7 @@ class TakeoffSequencer:
                     out.append(set_mode(MODE_TAKEOFF))
                 else:
                     out.append(MavCommand(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)))
-        if self.state == "climb" and own.pos[2] >= self.climb_fraction * min(layer, 50.0):
+        if self.state == "climb" and own.pos[2] >= self.climb_fraction * layer:
             self.state = "goto_wp0"
             self._last_try = -math.inf
             retry = True

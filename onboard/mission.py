@@ -146,7 +146,7 @@ class Gains:
     K_rdot: float = 1.0
     K_rtheta: float = 0.0
     K_theta: float = 39.0
-    K_thetadot: float = 4.0
+    K_thetadot: float = 200.0
     K_thetad: float = 39.0
     K_pattern: float = 1.0  # |K_m| of the potential: K_m > 0 for m < M, K_M < 0 (Thm 2.1)
     simplified: bool = True  # the flight-simplified law of Section IV-B
@@ -168,11 +168,12 @@ class Transitions:
     """Thresholds of the phase manager."""
 
     radius_tol: float = 5.0  # |r - r0| of every member, m
-    potential_eps: float = 0.005  # U - U* below this
+    potential_eps: float = 0.015  # U - U* below this (GPS noise alone gives ~0.008 at r0 = 17 m)
     dwell_s: float = 5.0  # criteria held this long
     sync_spread_deg: float = 12.0  # max phase distance from the team's mean in Phase 2
     xd_tol_deg: float = 10.0  # VL within this arc of X_d
     formation_tol: float = 3.0  # |r - r0| of every member before leaving at X_d, m
+    filter_s: float = 2.0  # s, low-pass on the criteria so that GPS noise does not reset a dwell
 
 
 @dataclass(frozen=True, slots=True)

@@ -133,6 +133,16 @@ class _Timers:
     ready_since: float | None = None
     synced_since: float | None = None
     formed_since: float | None = None
+    filt: dict[str, float] = field(default_factory=dict)  # low-passed criterion signals
+    t_filt: float | None = None
+
+    def smooth(self, now: float, tau: float, **signals: float) -> dict[str, float]:
+        """First-order low-pass of the criterion signals: GPS noise must not break a dwell."""
+        a = 1.0 if self.t_filt is None else 1.0 - math.exp(-max(now - self.t_filt, 0.0) / tau)
+        self.t_filt = now
+        for k, v in signals.items():
+            self.filt[k] = v if k not in self.filt else self.filt[k] + a * (v - self.filt[k])
+        return self.filt
 
 
 @dataclass
@@ -226,31 +236,32 @@ class PhaseManager:
         m = self.mission
         t = m.transitions
         r, theta, k, setting = v.r, v.theta, v.k, v.setting
+        tm = self._timers
+        f = tm.smooth(
+            now, t.filter_s, own_r=abs(float(r[k]) - setting.r0), dU=v.U - v.U_star,
+            max_r=float(np.max(np.abs(r - setting.r0))), spread=co.phase_spread(theta),
+        )
         flags = 0
         if self.phase >= Phase.WAIT:
-            if abs(r[k] - setting.r0) <= t.radius_tol:
+            if f["own_r"] <= t.radius_tol:
                 flags |= Flag.ON_CIRCLE
-            if v.U - v.U_star <= t.potential_eps:
+            if f["dU"] <= t.potential_eps:
                 flags |= Flag.PATTERN
         behind = any(p.phase < self.phase for p in members if p.epoch == self.epoch)
-        tm = self._timers
         if self.phase == Phase.WAIT:
             ok = bool(flags & Flag.ON_CIRCLE and flags & Flag.PATTERN)
             tm.ready_since = _held(tm.ready_since, ok, now)
             if ok and now - tm.ready_since >= t.dwell_s:
                 flags |= Flag.READY
         elif self.phase == Phase.TRANSITION:
-            ok = bool(
-                np.all(np.abs(r - setting.r0) <= t.radius_tol)
-                and co.phase_spread(theta) <= math.radians(t.sync_spread_deg)
-            )
+            ok = f["max_r"] <= t.radius_tol and f["spread"] <= math.radians(t.sync_spread_deg)
             tm.synced_since = _held(tm.synced_since, ok, now)
             if ok and now - tm.synced_since >= t.dwell_s:
                 flags |= Flag.SYNCED
                 if not behind:
                     self._enter(Phase.FORMATION, events, "synchronized")
         elif self.phase == Phase.FORMATION:
-            ok = bool(np.all(np.abs(r - setting.r0) <= t.formation_tol) and flags & Flag.PATTERN)
+            ok = bool(f["max_r"] <= t.formation_tol and flags & Flag.PATTERN)
             tm.formed_since = _held(tm.formed_since, ok, now)
             if ok and now - tm.formed_since >= t.dwell_s:
                 flags |= Flag.FORMED
@@ -266,7 +277,7 @@ class PhaseManager:
             self.wp_index = prog.index
             if prog.done:
                 flags |= Flag.COMPLETE
-            if np.all(np.abs(r - setting.r0) <= t.formation_tol):
+            if f["max_r"] <= t.formation_tol:
                 flags |= Flag.FORMED
         return flags
 

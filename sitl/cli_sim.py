@@ -1,0 +1,81 @@
+"""``vl-sitl sim``: the lockstep simulator, in-process, faster than real time, same report as the demo."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from onboard.mission import MissionError, load
+from sitl.cli_vehicles import _nonneg, _wind, _wrap
+from sitl.faults import parse_at
+from sitl.sim import SimConfig, Simulation
+
+HELP = "fly a mission file in lockstep (vehicles + the daemon's core + an in-memory peer bus)"
+
+
+def _probability(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1), got {text!r}")
+    return v
+
+
+def _team_size(text: str) -> int:
+    v = int(text)
+    if not 1 <= v <= 250:
+        raise argparse.ArgumentTypeError(f"must be an integer in 1..250, got {text!r}")
+    return v
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mission", required=True, metavar="FILE", help="mission file (TOML)")
+    p.add_argument("-n", type=_wrap(_team_size), default=None, metavar="N",
+                   help="team size (default: the mission's team; otherwise sysids 1..N)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--latency", type=_wrap(_nonneg), default=0.0, metavar="MS", help="peer bus latency")
+    p.add_argument("--jitter", type=_wrap(_nonneg), default=0.0, metavar="MS", help="extra random delay")
+    p.add_argument("--loss", type=_wrap(_probability), default=0.0, metavar="P", help="peer bus loss")
+    p.add_argument("--gps-noise", type=_wrap(_nonneg), default=0.0, metavar="SIGMA", help="GPS noise, m")
+    p.add_argument("--wind", type=_wrap(_wind), default=(0.0, 0.0), metavar="SPEED,DIR")
+    p.add_argument("--kill", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T")
+    p.add_argument("--join", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T",
+                   help="the vehicle boots at T instead of 0")
+    p.add_argument("--no-auto-go", action="store_true", help="do not give the operator's go")
+    p.add_argument("--max-time", type=_wrap(_nonneg), default=1500.0, metavar="S", help="simulated limit")
+    p.add_argument("--out", required=True, metavar="DIR", help="where report.json and truth.csv go")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        mission = load(args.mission)
+    except MissionError as e:
+        print(f"vl-sitl sim: {e}", file=sys.stderr)
+        return 2
+    n = args.n or mission.team.n
+    sysids = mission.team.sysids if n == mission.team.n else tuple(range(1, n + 1))
+    for flag, items in (("--kill", args.kill), ("--join", args.join)):
+        for sysid, _ in items:
+            if sysid not in sysids:
+                print(f"vl-sitl sim: {flag} {sysid}@..: sysid {sysid} is not in the team {list(sysids)}",
+                      file=sys.stderr)
+                return 2
+    cfg = SimConfig(
+        n=n, seed=args.seed, latency_ms=args.latency, jitter_ms=args.jitter, loss=args.loss,
+        gps_noise=args.gps_noise, wind=args.wind, kills=tuple(args.kill), joins=tuple(args.join),
+        auto_go=not args.no_auto_go, max_time=args.max_time,
+    )
+    t0 = time.perf_counter()
+    sim = Simulation(mission, cfg)
+    rec = sim.run()
+    rec.wall_s = time.perf_counter() - t0
+    rep = rec.write(args.out)
+    f = rep["formation"]["pair_error_m"]
+    print(
+        f"{'completed' if rep['completed'] else 'NOT completed'}: {rep['sim_s']:.0f} s simulated in "
+        f"{rep['wall_s']:.1f} s; phases entered at {rep['transitions']}; phase-4 pair error "
+        f"p95 {f['p95']:.2f} m; min separation {rep['min_separation_m']:.1f} m -> {args.out}"
+    )
+    return 0 if rep["completed"] else 1
+
+

@@ -1,0 +1,214 @@
+"""The flight record and report.json / truth.csv / ticks.csv (formats in DESIGN.md).
+
+Formation precision is judged from the simulator's true positions, never from the
+controller's own estimate.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pymap3d
+
+from onboard.mission import Mission
+
+TICK_COLUMNS = (
+    "t", "sysid", "phase", "epoch", "flags", "x", "y", "z", "vx", "vy", "vl_x", "vl_y", "r", "r0",
+    "potential", "potential_min", "acc_x", "acc_y", "cmd_airspeed", "cmd_course", "cmd_alt", "N", "M",
+)
+
+
+def neighbour_errors(P: np.ndarray, d0: float) -> np.ndarray:
+    """|d_ij - d0| for the polygon neighbours of horizontal positions P (N, 2).
+
+    Neighbours are consecutive around the centre of mass; a team of two has one pair.
+    """
+    n = len(P)
+    if n < 2:
+        return np.zeros(0)
+    c = P.mean(axis=0)
+    order = np.argsort(np.arctan2(P[:, 1] - c[1], P[:, 0] - c[0]))
+    Q = P[order]
+    if n == 2:
+        return np.array([abs(float(np.hypot(*(Q[0] - Q[1]))) - d0)])
+    d = np.hypot(*(Q - np.roll(Q, -1, axis=0)).T)
+    return np.abs(d - d0)
+
+
+def radius_errors(P: np.ndarray, r0: float) -> np.ndarray:
+    c = P.mean(axis=0)
+    return np.abs(np.hypot(*(P - c).T) - r0)
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    if x.size == 0:
+        return {"median": math.nan, "p95": math.nan, "max": math.nan}
+    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+
+
+@dataclass
+class FlightRecord:
+    mission: Mission
+    n: int
+    t_truth: list[float] = field(default_factory=list)
+    truth_rows: list[np.ndarray] = field(default_factory=list)  # per t: (n, 4) east, north, up, alive
+    ticks: list[tuple] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    phases: dict[int, list[list[float]]] = field(default_factory=dict)
+    counters: Counter = field(default_factory=Counter)
+    rejected: dict[str, int] = field(default_factory=lambda: {"decode": 0, "auth": 0, "replay": 0, "stale": 0})
+    completed: bool = False
+    sim_s: float = 0.0
+    wall_s: float = 0.0
+
+    def truth(self, now: float, agents: list) -> None:
+        row = np.empty((len(agents), 4))
+        for i, a in enumerate(agents):
+            s = a.ap.model.state
+            row[i] = (s.east, s.north, s.alt - self.mission.origin.alt, 1.0 if a.alive(now) else 0.0)
+        self.t_truth.append(now)
+        self.truth_rows.append(row)
+
+    def tick(self, now: float, sysid: int, own, tick) -> None:
+        d = tick.decision
+        hist = self.phases.setdefault(sysid, [])
+        if not hist or hist[-1][0] != d.phase:
+            hist.append([d.phase, round(now, 2)])
+        for e in d.events:
+            self.event(now, sysid, e)
+        c = tick.command
+        k = d.setting.members.index(sysid) if sysid in d.setting.members else 0
+        r = float(np.hypot(*(d.team_pos[k] - d.vl.pos))) if len(d.team_pos) else math.nan
+        self.ticks.append((
+            round(now, 2), sysid, d.phase, d.epoch, d.flags, own.pos[0], own.pos[1], own.pos[2],
+            own.vel[0], own.vel[1], float(d.vl.pos[0]), float(d.vl.pos[1]), r, d.setting.r0,
+            d.potential, d.potential_min, float(tick.acc[0]), float(tick.acc[1]),
+            c.airspeed if c else math.nan, c.course_deg if c else math.nan, c.altitude if c else math.nan,
+            d.setting.N, d.setting.M,
+        ))
+
+    def event(self, now: float, sysid: int, text: str) -> None:
+        self.events.append({"t": round(now, 2), "sysid": sysid, "text": text})
+
+    def count(self, what: str) -> None:
+        self.counters[what] += 1
+
+    def finish(self, now: float, completed: bool) -> None:
+        self.sim_s = now
+        self.completed = completed
+
+    # ------------------------------------------------------------------ derived figures
+    def positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Times (T,) and true positions (T, n, 4): east, north, up, alive."""
+        return np.array(self.t_truth), np.stack(self.truth_rows) if self.truth_rows else np.zeros((0, self.n, 4))
+
+    def transitions(self) -> dict[str, float]:
+        """When the team entered each phase: the first tick at which every live agent was in it."""
+        out: dict[str, float] = {}
+        by_t: dict[float, dict[int, int]] = {}
+        for row in self.ticks:
+            by_t.setdefault(row[0], {})[row[1]] = row[2]
+        for p in (1, 2, 3, 4):
+            for t in sorted(by_t):
+                ph = by_t[t]
+                if ph and all(v >= p for v in ph.values()) and len(ph) >= 1:
+                    out[str(p)] = t
+                    break
+        return out
+
+    def formation_series(self, t_from: float) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+        """Times, neighbour pair errors and radius errors of the live team from t_from on."""
+        t, P = self.positions()
+        d0 = self.mission.formation.d0
+        times, pairs, radii = [], [], []
+        for i in np.nonzero(t >= t_from)[0]:
+            alive = P[i, :, 3] > 0.5
+            Q = P[i, alive, :2]
+            if len(Q) < 2:
+                continue
+            times.append(t[i])
+            pairs.append(neighbour_errors(Q, d0))
+            radii.append(radius_errors(Q, self.mission.formation_radius(len(Q))))
+        return np.array(times), pairs, radii
+
+    def min_separation(self) -> float:
+        t, P = self.positions()
+        best = math.inf
+        for i in range(len(t)):
+            alive = P[i, :, 3] > 0.5
+            Q = P[i, alive, :3]
+            airborne = Q[:, 2] > 5.0
+            Q = Q[airborne]
+            if len(Q) < 2:
+                continue
+            D = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=2)
+            D[np.diag_indices(len(Q))] = np.inf
+            best = min(best, float(D.min()))
+        return best
+
+    def report(self) -> dict[str, Any]:
+        tr = self.transitions()
+        formation: dict[str, Any] = {"pair_error_m": _stats(np.zeros(0)), "radius_error_m": _stats(np.zeros(0))}
+        if "4" in tr:
+            _, pairs, radii = self.formation_series(tr["4"] + 30.0)
+            formation = {
+                "pair_error_m": _stats(np.concatenate(pairs) if pairs else np.zeros(0)),
+                "radius_error_m": _stats(np.concatenate(radii) if radii else np.zeros(0)),
+            }
+        potential: dict[str, dict[str, float]] = {}
+        for p in (1, 2, 3):
+            rows = [r for r in self.ticks if r[2] == p]
+            if rows:
+                last = rows[-1]
+                potential[str(p)] = {"final": float(last[14]), "minimum": float(last[15])}
+        return {
+            "n": self.n,
+            "completed": bool(self.completed),
+            "sim_s": round(self.sim_s, 2),
+            "wall_s": round(self.wall_s, 2),
+            "transitions": tr,
+            "formation": formation,
+            "min_separation_m": self.min_separation(),
+            "potential": potential,
+            "rejected": dict(self.rejected),
+            "bus": dict(self.counters),
+            "agents": [{"sysid": s, "phases": h} for s, h in sorted(self.phases.items())],
+            "events": self.events,
+        }
+
+    def write(self, out: str | Path) -> dict[str, Any]:
+        """Write report.json, truth.csv and ticks.csv into ``out``; return the report."""
+        d = Path(out)
+        d.mkdir(parents=True, exist_ok=True)
+        rep = self.report()
+        (d / "report.json").write_text(json.dumps(rep, indent=1, default=_json_default))
+        t, P = self.positions()
+        o = self.mission.origin
+        sysids = self.mission.team.sysids
+        with (d / "truth.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["t", "sysid", "lat", "lon", "alt_m"])
+            if len(t):
+                lat, lon, alt = pymap3d.enu2geodetic(P[:, :, 0], P[:, :, 1], P[:, :, 2], o.lat, o.lon, o.alt)
+                for i in range(len(t)):
+                    for k, s in enumerate(sysids):
+                        if P[i, k, 3] > 0.5:
+                            w.writerow([f"{t[i]:.1f}", s, f"{lat[i, k]:.8f}", f"{lon[i, k]:.8f}", f"{alt[i, k]:.2f}"])
+        with (d / "ticks.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(TICK_COLUMNS)
+            w.writerows(self.ticks)
+        return rep
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(type(x))

@@ -1,0 +1,200 @@
+"""The lockstep simulator: the stub's vehicles + the daemon's core per agent + an in-memory bus.
+
+No sockets and no wall clock: every 0.1 s of simulated time each vehicle is advanced, each
+agent's ``AgentCore.step`` (the very code ``vl-onboard`` runs) is called with its telemetry and
+its peers' states as delivered by a bus with latency, jitter and loss, and the MAVLink commands
+it returns go to its autopilot's ``handle_command``. Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from onboard.core import AgentCore, OwnState, Tick
+from onboard.mission import Mission, Team
+from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
+from sitl.autopilot import Autopilot
+from sitl.model import wind_components
+from sitl.report import FlightRecord
+
+TICK = 0.1  # s, the daemon's 10 Hz loop
+
+
+@dataclass(frozen=True, slots=True)
+class SimConfig:
+    n: int = 3
+    seed: int = 0
+    latency_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+    gps_noise: float = 0.0
+    wind: tuple[float, float] = (0.0, 0.0)  # speed m/s, direction from (deg)
+    kills: tuple[tuple[int, float], ...] = ()  # (sysid, t)
+    joins: tuple[tuple[int, float], ...] = ()  # (sysid, boot time)
+    auto_go: bool = True
+    max_time: float = 1500.0
+    tail_s: float = 10.0  # flown after the route is complete
+
+
+@dataclass
+class _Agent:
+    sysid: int
+    ap: Autopilot
+    core: AgentCore
+    boot: float
+    killed_at: float | None = None
+    inbox: dict[int, tuple[float, PeerState]] = field(default_factory=dict)  # sender -> (t_sent, state)
+    last: Tick | None = None
+    pending_cmd: OperatorCommand | None = None
+
+    def alive(self, now: float) -> bool:
+        return now >= self.boot and self.killed_at is None
+
+
+def team_mission(mission: Mission, n: int) -> Mission:
+    """The mission for a team of n: its own sysids if it lists n, else sysids 1..n."""
+    if n == mission.team.n:
+        return mission
+    return replace(mission, team=Team(mission.team.name, tuple(range(1, n + 1))))
+
+
+class Simulation:
+    """Runs one mission in lockstep. ``run()`` returns the flight record."""
+
+    def __init__(self, mission: Mission, cfg: SimConfig) -> None:
+        self.cfg = cfg
+        self.mission = team_mission(mission, cfg.n)
+        m = self.mission
+        self.rng = np.random.default_rng(cfg.seed)
+        wind_ne = wind_components(*cfg.wind) if cfg.wind[0] else (0.0, 0.0)
+        joins = dict(cfg.joins)
+        self.agents: list[_Agent] = []
+        wp0 = m.waiting.wp0
+        for i, sysid in enumerate(m.team.sysids):
+            boot = joins.get(sysid, 0.0)
+            # A line of aircraft on the field south of WP0, 40 m apart, facing north.
+            offset_e = wp0.east + 40.0 * (i - (m.team.n - 1) / 2)
+            offset_n = wp0.north - 250.0
+            ap = Autopilot(
+                sysid, (m.origin.lat, m.origin.lon, m.origin.alt), heading_deg=0.0,
+                offset_ne=(offset_n, offset_e), wind_ne=wind_ne, gps_sigma=cfg.gps_noise,
+                seed=cfg.seed * 1000 + sysid, boot_time=boot,
+                params={
+                    "AIRSPEED_MIN": m.envelope.airspeed_min, "AIRSPEED_MAX": m.envelope.airspeed_max,
+                    "ROLL_LIMIT_DEG": m.envelope.max_bank_deg, "TKOFF_ALT": m.altitude_of(sysid),
+                    "AIRSPEED_CRUISE": m.V0,
+                },
+            )
+            self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot))
+        self.kills = dict(cfg.kills)
+        self.record = FlightRecord(m, cfg.n)
+        self._bus: list[tuple[float, int, int, int, PeerState, float]] = []  # heap
+        self._seq = 0
+        self.go_epoch: int | None = None
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> FlightRecord:
+        m = self.mission
+        cfg = self.cfg
+        steps = int(cfg.max_time / TICK)
+        done_at: float | None = None
+        for i in range(1, steps + 1):
+            now = i * TICK
+            for a in self.agents:
+                if a.killed_at is None and a.sysid in self.kills and now >= self.kills[a.sysid]:
+                    a.killed_at = now
+                    a.ap.crashed = True
+                    self.record.event(now, a.sysid, "lost (killed)")
+                a.ap.advance_to(now)
+            self.record.truth(now, self.agents)
+            self._deliver(now)
+            for a in self.agents:
+                if not a.alive(now):
+                    continue
+                own = self._own(a, now)
+                peers = [
+                    replace(s, age=now - t_sent + s.age) for (t_sent, s) in a.inbox.values()
+                    if now - t_sent + s.age <= m.peers.timeout
+                ]
+                tick = a.core.step(now, own, peers, a.pending_cmd)
+                a.pending_cmd = None
+                a.last = tick
+                for act in tick.actions:
+                    res = a.ap.handle_command(act.command, act.params, is_int=act.is_int, frame=act.frame, now=now)
+                    if res != 0:
+                        self.record.count(f"nack_{act.command}_{res}")
+                self.record.tick(now, a.sysid, own, tick)
+                self._publish(now, a, own, tick)
+            if cfg.auto_go:
+                self._maybe_go(now)
+            live = [a for a in self.agents if a.alive(now)]
+            if live and all(a.last and a.last.decision.flags & Flag.COMPLETE for a in live):
+                done_at = done_at if done_at is not None else now
+                if now - done_at >= cfg.tail_s:
+                    break
+        self.record.finish(now, completed=done_at is not None)
+        return self.record
+
+    def _own(self, a: _Agent, now: float) -> OwnState:
+        tm = a.ap.telemetry()
+        m = self.mission
+        if tm.position_valid:
+            e, n, u = m.origin.to_enu(tm.lat, tm.lon, tm.alt_amsl)
+        else:
+            e = n = u = 0.0
+        return OwnState(
+            t=now, pos=(e, n, u), vel=(tm.ve, tm.vn, -tm.vd), airspeed=tm.airspeed, mode=tm.mode,
+            armed=tm.armed, position_valid=tm.position_valid, flying=tm.flying,
+        )
+
+    def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick) -> None:
+        d = tick.decision
+        st = PeerState(a.sysid, Kinematics(own.pos, own.vel), d.phase, d.epoch, d.flags, 0.0)
+        cfg = self.cfg
+        for b in self.agents:
+            if b is a or not b.alive(now):
+                continue
+            if cfg.loss > 0 and self.rng.random() < cfg.loss:
+                self.record.count("lost")
+                continue
+            delay = cfg.latency_ms / 1000.0
+            if cfg.jitter_ms > 0:
+                delay += self.rng.uniform(0.0, cfg.jitter_ms / 1000.0)
+            self._seq += 1
+            heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, b.sysid, st, now))
+
+    def _deliver(self, now: float) -> None:
+        by_id = {a.sysid: a for a in self.agents}
+        while self._bus and self._bus[0][0] <= now + 1e-9:
+            _, _, src, dst, st, t_sent = heapq.heappop(self._bus)
+            b = by_id[dst]
+            prev = b.inbox.get(src)
+            if prev is None or prev[0] < t_sent:  # the peer layer drops what is older (replay)
+                b.inbox[src] = (t_sent, st)
+
+    def _maybe_go(self, now: float) -> None:
+        """The operator's `go`, given when every live member is ready (as `vl-gcs go` checks)."""
+        if self.go_epoch is not None:
+            return
+        live = [a for a in self.agents if a.alive(now) and a.last is not None]
+        if len(live) < sum(1 for a in self.agents if a.alive(now)):
+            return
+        if not live or not all(
+            a.last.decision.phase == Phase.WAIT and a.last.decision.flags & Flag.READY for a in live
+        ):
+            return
+        epoch = max(a.last.decision.epoch for a in live) + 1
+        self.go_epoch = epoch
+        self.record.event(now, 0, f"operator go (epoch {epoch})")
+        for a in live:
+            if self.cfg.loss > 0 and self.rng.random() < self.cfg.loss:
+                continue  # this agent missed it: it must follow its peers
+            a.pending_cmd = OperatorCommand(CommandKind.GO, epoch)
+
+
+def simulate(mission: Mission, cfg: SimConfig) -> FlightRecord:
+    """Fly ``mission`` in lockstep and return its record (report, truth, ticks)."""
+    return Simulation(mission, cfg).run()
