@@ -1,0 +1,756 @@
+"""Pure ArduPlane-like autopilot on top of :mod:`sitl.model` (no IO, no wall clock).
+
+Everything the MAVLink server (or the in-process lockstep simulator) does to a vehicle
+goes through a handful of calls: :meth:`Autopilot.handle_command` (any ``MAV_CMD`` as
+ArduPlane answers it, returning a ``MAV_RESULT``), :meth:`Autopilot.set_mode`,
+:meth:`Autopilot.gcs_heartbeat`, the parameter calls, :meth:`Autopilot.step` /
+:meth:`Autopilot.advance_to` with simulated time, and :meth:`Autopilot.telemetry`.
+
+Behaviour follows what DESIGN.md records from ArduPlane 4.7-dev SITL:
+
+* modes by ``custom_mode`` number (:class:`Mode`); re-selecting the current mode is a no-op
+  (ArduPlane's ``set_mode`` returns early), any other mode change clears the GUIDED
+  overrides;
+* ``MAV_CMD_GUIDED_CHANGE_SPEED/_ALTITUDE/_HEADING`` with ArduPlane's ACKs: FAILED outside
+  GUIDED, DENIED for a ground-speed type, a heading >= 360 or an altitude of 0, FAILED for
+  an airspeed outside ``AIRSPEED_MIN..AIRSPEED_MAX``; each override holds until the next
+  mode change (a heading hold flies straight on forever);
+* ``MAV_CMD_DO_REPOSITION`` only as COMMAND_INT (UNSUPPORTED as COMMAND_LONG); outside
+  GUIDED it needs ``param2`` bit 0 (change mode) or it FAILS; it flies to the point and
+  circles it (``param3`` radius, ``param4`` nonzero = counter-clockwise);
+* ``MAV_CMD_DO_CHANGE_SPEED`` sets the cruise airspeed, which a GUIDED_CHANGE_SPEED
+  override masks while it is active;
+* start-up: no position (lat/lon 0) until the estimator has settled (``settle_s``, about
+  20 s), arming refused until ``settle_s + arm_delay_s`` (about 25 s) unless forced;
+* TAKEOFF mode + arm: climb on the current heading to ``TKOFF_ALT`` then circle there.
+
+GCS failsafe, as in ArduPlane's ``Plane::check_long_failsafe`` and
+``Plane::failsafe_long_on_event`` (ArduPlane/system.cpp and events.cpp):
+
+* only HEARTBEATs (and RC_CHANNELS_OVERRIDE / MANUAL_CONTROL) whose *system id* is the
+  GCS sysid parameter (``MAV_GCS_SYSID`` in 4.7, ``SYSID_MYGCS`` before; default 255)
+  reset the timer; heartbeats from any other sysid (another vehicle, a companion that
+  heartbeats with its own sysid) do not count;
+* the failsafe can only fire after such a heartbeat has been seen once (never-seen guard);
+* ``FS_GCS_ENABL``: 0 off, 1 heartbeat, 2 RADIO_STATUS remote RSSI (never received by the
+  stub, so it never fires), 3 heartbeat but only in AUTO;
+* the timeout is ``FS_LONG_TIMEOUT`` (s, default 5). ArduPlane has no ``FS_GCS_TIMEOUT``
+  (that name is Copter/Rover's), so the stub has none either: code that sets it would be
+  silently ignored by a real ArduPlane too;
+* the action, ``FS_LONG_ACTN`` (0 continue, 1 RTL, 2 glide, 3 parachute): in GUIDED and
+  AUTO only 1 (RTL) and 2 (FBWA glide) act -- with 0 ("continue") a GUIDED aircraft keeps
+  its overrides and flies on; in MANUAL/FBWA/CIRCLE/LOITER anything but 2 or 3 means RTL;
+  TAKEOFF and RTL are left alone;
+* when heartbeats resume the failsafe clears ("GCS Failsafe Off") but the mode is *not*
+  restored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import ClassVar
+
+import numpy as np
+
+from sitl.model import FixedWingModel, G, ModelParams
+
+
+class Mode(IntEnum):
+    """ArduPlane ``custom_mode`` numbers."""
+
+    MANUAL = 0
+    CIRCLE = 1
+    FBWA = 5
+    AUTO = 10
+    RTL = 11
+    LOITER = 12
+    TAKEOFF = 13
+    GUIDED = 15
+    INITIALISING = 16
+
+
+class MavResult(IntEnum):
+    """``MAV_RESULT`` values (defined here so the autopilot does not need the MAVLink layer)."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+# MAV_CMD numbers used here.
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_DO_CHANGE_SPEED = 178
+CMD_DO_SET_HOME = 179
+CMD_DO_REPOSITION = 192
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_GUIDED_CHANGE_SPEED = 43000
+CMD_GUIDED_CHANGE_ALTITUDE = 43001
+CMD_GUIDED_CHANGE_HEADING = 43002
+
+FORCE_MAGIC = 21196.0  # ArduPilot's "force" value in param2 of ARM_DISARM
+MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+
+# MAV_FRAME values accepted for altitudes.
+FRAME_GLOBAL = 0
+FRAME_GLOBAL_RELATIVE_ALT = 3
+FRAME_GLOBAL_INT = 5
+FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+_AMSL_FRAMES = {FRAME_GLOBAL, FRAME_GLOBAL_INT}
+_REL_FRAMES = {FRAME_GLOBAL_RELATIVE_ALT, FRAME_GLOBAL_RELATIVE_ALT_INT}
+
+# MAV_PARAM_TYPE values.
+PT_INT8, PT_INT16, PT_INT32, PT_REAL32 = 2, 4, 6, 9
+
+# name -> (default, MAV_PARAM_TYPE, doc). A small but real table: the meanings are
+# ArduPlane's (4.7 names where they changed).
+PARAM_DEFAULTS: dict[str, tuple[float, int, str]] = {
+    "MAV_SYSID": (1, PT_INT16, "this vehicle's MAVLink system id (applied at reboot)"),
+    "MAV_GCS_SYSID": (255, PT_INT16, "sysid whose heartbeats feed the GCS failsafe"),
+    "TKOFF_ALT": (50.0, PT_REAL32, "TAKEOFF mode target altitude above home, m"),
+    "WP_LOITER_RAD": (60, PT_INT16, "loiter radius, m; negative = counter-clockwise"),
+    "RTL_RADIUS": (0, PT_INT16, "RTL loiter radius, m; 0 = WP_LOITER_RAD"),
+    "RTL_ALTITUDE": (100.0, PT_REAL32, "RTL altitude above home, m; -1 = current"),
+    "AIRSPEED_MIN": (10, PT_INT16, "minimum commanded airspeed, m/s"),
+    "AIRSPEED_MAX": (30, PT_INT16, "maximum commanded airspeed, m/s"),
+    "AIRSPEED_CRUISE": (22.0, PT_REAL32, "cruise airspeed, m/s"),
+    "ROLL_LIMIT_DEG": (45.0, PT_REAL32, "maximum bank angle, deg"),
+    "TECS_CLMB_MAX": (4.0, PT_REAL32, "maximum climb rate, m/s"),
+    "TECS_SINK_MAX": (4.0, PT_REAL32, "maximum sink rate, m/s"),
+    "FS_GCS_ENABL": (0, PT_INT8, "GCS failsafe: 0 off, 1 heartbeat, 2 RSSI, 3 heartbeat in AUTO"),
+    "FS_LONG_TIMEOUT": (5.0, PT_REAL32, "long (and GCS) failsafe timeout, s"),
+    "FS_LONG_ACTN": (0, PT_INT8, "long failsafe action: 0 continue, 1 RTL, 2 glide, 3 chute"),
+    "FS_SHORT_ACTN": (0, PT_INT8, "short (RC only) failsafe action"),
+    "ARMING_CHECK": (1, PT_INT32, "pre-arm checks; 0 skips the estimator wait"),
+}
+# Pre-4.7 names still answered, so that tools written for older firmware find them.
+PARAM_ALIASES = {"SYSID_THISMAV": "MAV_SYSID", "SYSID_MYGCS": "MAV_GCS_SYSID"}
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap_pi(a: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+def _finite(*xs: float) -> bool:
+    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """Snapshot of what the vehicle reports (its estimate, with GPS noise and glitches).
+
+    Angles in degrees except roll/pitch/yaw (radians, as in MAVLink ATTITUDE); velocities
+    NED in m/s; altitudes in m.
+    """
+
+    time_s: float  # simulated seconds since the clock's zero
+    time_boot_ms: int
+    time_unix_us: int  # simulated UNIX time: the swarm's common clock
+    lat: float  # deg; 0 until the estimator has settled
+    lon: float
+    alt_amsl: float  # m
+    alt_rel: float  # m above home
+    vn: float
+    ve: float
+    vd: float
+    airspeed: float
+    groundspeed: float
+    heading_deg: float  # [0, 360)
+    roll: float
+    pitch: float
+    yaw: float
+    climb: float  # m/s, positive up
+    throttle: int  # %
+    mode: int  # custom_mode
+    armed: bool
+    fix_type: int  # GPS_FIX_TYPE: 0 no GPS, 1 no fix, 3 3D fix
+    satellites: int
+    position_valid: bool
+    home_set: bool
+    home_lat: float
+    home_lon: float
+    home_alt: float
+    gps_lat: float  # raw GPS fix (valid once fix_type >= 3, before the estimator settles)
+    gps_lon: float
+    gps_alt: float
+    failsafe: bool
+    flying: bool
+
+
+class Autopilot:
+    """One ArduPlane-like vehicle: the model plus modes, commands, parameters, failsafe.
+
+    ``boot_time`` is the simulated time (s) at which the vehicle booted; ``unix_epoch`` is
+    the UNIX time (s) of simulated time 0, shared by every vehicle of a swarm so that
+    SYSTEM_TIME is a common clock. ``settle_s`` is the estimator settle time after boot,
+    ``arm_delay_s`` the extra time before the pre-arm checks pass. ``params`` overrides
+    entries of :data:`PARAM_DEFAULTS`.
+    """
+
+    PHYSICS_DT = 0.02  # s, largest model step; advance_to() sub-steps to it
+
+    def __init__(
+        self,
+        sysid: int,
+        home: tuple[float, float, float] = (43.5632, 1.4805, 150.0),
+        *,
+        heading_deg: float = 0.0,
+        offset_ne: tuple[float, float] = (0.0, 0.0),
+        wind_ne: tuple[float, float] = (0.0, 0.0),
+        gps_sigma: float = 0.0,
+        seed: int | None = None,
+        boot_time: float = 0.0,
+        unix_epoch: float = 1_700_000_000.0,
+        settle_s: float = 20.0,
+        arm_delay_s: float = 5.0,
+        params: dict[str, float] | None = None,
+    ) -> None:
+        self.sysid = sysid
+        self.boot_time = boot_time
+        self.now = boot_time
+        self.unix_epoch = unix_epoch
+        self.settle_s = settle_s
+        self.arm_delay_s = arm_delay_s
+        self._param_type = {k: v[1] for k, v in PARAM_DEFAULTS.items()}
+        self.params: dict[str, float] = {k: float(v[0]) for k, v in PARAM_DEFAULTS.items()}
+        self.params["MAV_SYSID"] = float(sysid)
+        for k, v in (params or {}).items():
+            self.set_param(k, v)
+        rng = np.random.default_rng(sysid if seed is None else seed)
+        self.model = FixedWingModel(
+            home_lat=home[0], home_lon=home[1], home_alt=home[2],
+            params=ModelParams(), wind_north=wind_ne[0], wind_east=wind_ne[1],
+            gps_sigma=gps_sigma, rng=rng,
+        )
+        st = self.model.state
+        st.north, st.east = offset_ne
+        st.heading = math.radians(heading_deg) % _TWO_PI
+        self._apply_params()
+        self.mode = Mode.MANUAL
+        self.armed = False
+        self.crashed = False  # set by fault injection: the vehicle no longer exists
+        self.home_set = False
+        self.home = home
+        self.gps_offset_ne = (0.0, 0.0)  # GPS glitch (m): moves the estimate, not the truth
+        self._gps_noise = (0.0, 0.0, 0.0)
+        self._next_gps_epoch = boot_time
+        self.statustext: deque[tuple[int, str]] = deque(maxlen=64)  # (MAV_SEVERITY, text)
+        # Navigation targets.
+        self._target_ne = (st.north, st.east)
+        self._target_alt = st.alt
+        self._radius = 60.0
+        self._ccw = False
+        self._cruise = self.params["AIRSPEED_CRUISE"]
+        self._takeoff_heading = st.heading
+        self._takeoff_done = False
+        # GUIDED overrides (None = not active); cleared on a mode change.
+        self._ov_speed: float | None = None
+        self._ov_speed_accel = 0.0
+        self._ov_speed_target: float | None = None
+        self._ov_alt: float | None = None
+        self._ov_alt_rate = 0.0
+        self._ov_alt_demand = 0.0
+        self._ov_heading: float | None = None  # rad
+        self._ov_heading_is_cog = True
+        self._ov_bank_max: float | None = None
+        # GCS failsafe.
+        self._gcs_last_seen: float | None = None
+        self.failsafe = False
+        self.text(6, "ArduPlane V4.7.0-dev (vlswarm stub)")
+
+    # ------------------------------------------------------------------ helpers
+    def text(self, severity: int, msg: str) -> None:
+        """Queue a STATUSTEXT (severity is MAV_SEVERITY: 4 warning, 6 info)."""
+        self.statustext.append((severity, msg[:50]))
+
+    def _since_boot(self, now: float | None = None) -> float:
+        return (self.now if now is None else now) - self.boot_time
+
+    def position_valid(self, now: float | None = None) -> bool:
+        """True once the estimator has its origin (lat/lon reported)."""
+        return self._since_boot(now) >= self.settle_s
+
+    def _gps_fix(self) -> bool:
+        return self._since_boot() >= min(2.0, self.settle_s)
+
+    def _apply_params(self) -> None:
+        """Push the parameters that shape the airframe's envelope into the model."""
+        p = self.model.params
+        p.airspeed_min = self.params["AIRSPEED_MIN"]
+        p.airspeed_max = max(self.params["AIRSPEED_MAX"], p.airspeed_min)
+        p.bank_max = math.radians(self.params["ROLL_LIMIT_DEG"])
+        p.climb_max = self.params["TECS_CLMB_MAX"]
+        p.sink_max = self.params["TECS_SINK_MAX"]
+
+    # ------------------------------------------------------------------ parameters
+    def param_names(self) -> list[str]:
+        """Parameter names in index order."""
+        return list(self.params)
+
+    def param_type(self, name: str) -> int:
+        """MAV_PARAM_TYPE of a parameter."""
+        return self._param_type[PARAM_ALIASES.get(name, name)]
+
+    def get_param(self, name: str) -> float | None:
+        """Value of a parameter, None if there is no such parameter."""
+        return self.params.get(PARAM_ALIASES.get(name, name))
+
+    def set_param(self, name: str, value: float) -> bool:
+        """Set a parameter; False (and no change) if unknown or not a finite number."""
+        name = PARAM_ALIASES.get(name, name)
+        if name not in self.params or not _finite(value):
+            return False
+        if self._param_type[name] != PT_REAL32:
+            value = float(round(value))
+        self.params[name] = float(value)
+        if hasattr(self, "model"):
+            self._apply_params()
+            if name == "AIRSPEED_CRUISE":
+                self._cruise = float(value)
+        return True
+
+    # ------------------------------------------------------------------ inputs
+    def gcs_heartbeat(self, sysid: int, now: float) -> None:
+        """A HEARTBEAT (or RC override / MANUAL_CONTROL) from ``sysid`` arrived at ``now``.
+
+        Only the GCS sysid parameter counts, as in ArduPilot (``sysid_is_gcs``)."""
+        if sysid != int(self.params["MAV_GCS_SYSID"]):
+            return
+        self._gcs_last_seen = now
+        if self.failsafe:
+            self.failsafe = False
+            self.text(4, "GCS Failsafe Off")
+
+    def set_mode(self, mode: int, now: float | None = None) -> int:
+        """Change flight mode; returns a MAV_RESULT (FAILED for an unknown mode or one
+        that needs a position before the estimator has settled)."""
+        try:
+            m = Mode(int(mode))
+        except (ValueError, TypeError, OverflowError):
+            return MavResult.FAILED
+        if m == Mode.INITIALISING:
+            return MavResult.FAILED
+        if m == self.mode:
+            return MavResult.ACCEPTED  # ArduPlane returns early: overrides persist
+        needs_pos = m in (Mode.AUTO, Mode.RTL, Mode.LOITER, Mode.GUIDED, Mode.TAKEOFF)
+        if needs_pos and not self.position_valid(now):
+            self.text(4, f"Mode change to {m.name} failed: requires position")
+            return MavResult.FAILED
+        self._enter(m)
+        return MavResult.ACCEPTED
+
+    def _clear_overrides(self) -> None:
+        self._ov_speed = self._ov_speed_target = None
+        self._ov_alt = None
+        self._ov_heading = None
+        self._ov_bank_max = None
+
+    def _loiter_radius(self) -> tuple[float, bool]:
+        r = self.params["WP_LOITER_RAD"]
+        return max(abs(r), 5.0), r < 0
+
+    def _enter(self, m: Mode) -> None:
+        st = self.model.state
+        self._clear_overrides()
+        self.mode = m
+        here = (st.north, st.east)
+        r, ccw = self._loiter_radius()
+        if m in (Mode.LOITER, Mode.GUIDED):
+            self._target_ne, self._target_alt = here, st.alt
+            self._radius, self._ccw = r, ccw
+        elif m == Mode.CIRCLE:
+            self._target_alt = st.alt
+        elif m in (Mode.RTL, Mode.AUTO):
+            # AUTO with the (always empty) mission completes at once and loiters at home.
+            rr = self.params["RTL_RADIUS"]
+            self._radius = max(abs(rr), 5.0) if rr else r
+            self._ccw = rr < 0 if rr else ccw
+            self._target_ne = self.model.local(self.home[0], self.home[1])
+            ra = self.params["RTL_ALTITUDE"]
+            self._target_alt = st.alt if ra < 0 else self.home[2] + ra
+        elif m == Mode.TAKEOFF:
+            self._takeoff_heading = st.heading
+            self._takeoff_done = False
+            self._target_alt = self.home[2] + self.params["TKOFF_ALT"]
+            self._radius, self._ccw = r, ccw
+        elif m in (Mode.MANUAL, Mode.FBWA):
+            self._target_alt = st.alt
+        self.text(6, f"Flight mode {m.name}")
+
+    # ------------------------------------------------------------------ commands
+    def handle_command(self, command: int, params: tuple[float, ...], *, is_int: bool,
+                       frame: int, now: float) -> int:
+        """Execute a ``MAV_CMD`` as ArduPlane does and return its ``MAV_RESULT``.
+
+        ``params`` are the 7 parameters (for COMMAND_INT, p5/p6 already scaled to degrees
+        and p7 in metres); ``is_int`` says whether it came as COMMAND_INT; ``frame`` is the
+        COMMAND_INT frame (callers pass MAV_FRAME_GLOBAL_RELATIVE_ALT for COMMAND_LONG, as
+        ArduPilot's own COMMAND_LONG -> COMMAND_INT conversion does)."""
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        try:
+            handler = self._COMMANDS.get(int(command))
+        except (TypeError, ValueError, OverflowError):
+            return MavResult.UNSUPPORTED
+        if handler is None or self.crashed:
+            return MavResult.UNSUPPORTED
+        return int(handler(self, p, is_int, frame, now))
+
+    def _cmd_arm(self, p, is_int, frame, now) -> int:
+        force = p[1] == FORCE_MAGIC
+        if p[0] == 1.0:
+            if self.armed:
+                return MavResult.ACCEPTED
+            checks = self.params["ARMING_CHECK"] != 0
+            if not force and self._since_boot(now) < self.settle_s + self.arm_delay_s and checks:
+                self.text(3, "PreArm: AHRS: waiting for home")
+                return MavResult.FAILED
+            if not self.home_set:
+                self._set_home_here()
+            self.armed = True
+            self.text(6, "Arming motors")
+            return MavResult.ACCEPTED
+        if p[0] == 0.0:
+            if not self.armed:
+                return MavResult.ACCEPTED
+            if not self.model.state.on_ground and not force:
+                self.text(4, "Disarm refused: flying")
+                return MavResult.FAILED
+            self.armed = False
+            self.text(6, "Disarming motors")
+            return MavResult.ACCEPTED
+        return MavResult.UNSUPPORTED
+
+    def _cmd_set_mode(self, p, is_int, frame, now) -> int:
+        if not _finite(p[0], p[1]):
+            return MavResult.FAILED
+        if not int(p[0]) & MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return MavResult.UNSUPPORTED
+        return self.set_mode(int(p[1]), now)
+
+    def _cmd_rtl(self, p, is_int, frame, now) -> int:
+        return self.set_mode(Mode.RTL, now)
+
+    def _cmd_change_speed(self, p, is_int, frame, now) -> int:
+        # p1 speed type (0 airspeed, 1 groundspeed), p2 speed (-1/-2: no change).
+        if not _finite(p[0], p[1]):
+            return MavResult.DENIED
+        if p[1] < 0.0:
+            return MavResult.ACCEPTED
+        if int(p[0]) == 0:
+            if not self.model.params.airspeed_min <= p[1] <= self.model.params.airspeed_max:
+                return MavResult.FAILED
+            self._cruise = p[1]  # masked by an active GUIDED_CHANGE_SPEED override
+            return MavResult.ACCEPTED
+        return MavResult.ACCEPTED  # ground-speed minimum: accepted, not modelled
+
+    def _cmd_set_home(self, p, is_int, frame, now) -> int:
+        if p[0] == 1.0:
+            self._set_home_here()
+            return MavResult.ACCEPTED
+        if not _finite(p[4], p[5], p[6]) or not (-90 <= p[4] <= 90 and -180 <= p[5] <= 180):
+            return MavResult.DENIED
+        if p[4] == 0.0 and p[5] == 0.0:
+            return MavResult.DENIED
+        # The model's local frame stays about the boot point; only the reported home moves.
+        self.home = (p[4], p[5], p[6])
+        self.home_set = True
+        return MavResult.ACCEPTED
+
+    def _alt_from_frame(self, alt: float, frame: int) -> float | None:
+        """AMSL altitude of ``alt`` given in ``frame``; None for an unsupported frame."""
+        if frame in _AMSL_FRAMES:
+            return alt
+        if frame in _REL_FRAMES:
+            return self.home[2] + alt
+        return None
+
+    def _cmd_reposition(self, p, is_int, frame, now) -> int:
+        if not is_int:
+            return MavResult.UNSUPPORTED
+        if self.mode != Mode.GUIDED and not (_finite(p[1]) and int(p[1]) & 1):
+            return MavResult.FAILED
+        lat, lon = p[4], p[5]
+        if not _finite(lat, lon) or not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            return MavResult.DENIED
+        if lat == 0.0 and lon == 0.0:
+            return MavResult.DENIED
+        alt = None
+        if _finite(p[6]):
+            alt = self._alt_from_frame(p[6], frame)
+            if alt is None:
+                return MavResult.DENIED
+        if self.mode != Mode.GUIDED:
+            res = self.set_mode(Mode.GUIDED, now)
+            if res != MavResult.ACCEPTED:
+                return res
+        self._target_ne = self.model.local(lat, lon)
+        if alt is not None:
+            self._target_alt = alt
+            self._ov_alt = None
+        r, ccw = self._loiter_radius()
+        self._radius = abs(p[2]) if _finite(p[2]) and abs(p[2]) >= 5.0 else r
+        self._ccw = bool(_finite(p[3]) and p[3] != 0.0) if _finite(p[3]) else ccw
+        self._ov_heading = None  # flying to a point replaces a heading hold
+        return MavResult.ACCEPTED
+
+    def _cmd_guided_speed(self, p, is_int, frame, now) -> int:
+        if self.mode != Mode.GUIDED:
+            return MavResult.FAILED
+        if not _finite(p[0]) or int(p[0]) != 0:
+            return MavResult.DENIED  # only airspeed (type 0) is supported by ArduPlane
+        mp = self.model.params
+        if not (_finite(p[1]) and mp.airspeed_min <= p[1] <= mp.airspeed_max):
+            return MavResult.FAILED
+        accel = p[2] if _finite(p[2]) and p[2] > 0.0 else 0.0
+        self._ov_speed_target = p[1]
+        self._ov_speed_accel = accel
+        if self._ov_speed is None or accel == 0.0:
+            self._ov_speed = p[1] if accel == 0.0 else self._current_speed_target()
+        return MavResult.ACCEPTED
+
+    def _cmd_guided_alt(self, p, is_int, frame, now) -> int:
+        if self.mode != Mode.GUIDED:
+            return MavResult.FAILED
+        if not _finite(p[6]) or p[6] == 0.0:
+            return MavResult.DENIED
+        alt = self._alt_from_frame(p[6], frame)
+        if alt is None:
+            return MavResult.DENIED
+        self._ov_alt = alt
+        self._ov_alt_rate = p[2] if _finite(p[2]) and p[2] > 0.0 else 0.0
+        if self._ov_alt_rate > 0.0:
+            # ArduPlane SITL: a nonzero rate only creeps; mimic it by slewing the demand
+            # from the present altitude at a small fraction of the asked rate.
+            self._ov_alt_demand = self.model.state.alt
+        return MavResult.ACCEPTED
+
+    def _cmd_guided_heading(self, p, is_int, frame, now) -> int:
+        if self.mode != Mode.GUIDED:
+            return MavResult.FAILED
+        if not _finite(p[0]):
+            return MavResult.DENIED
+        kind = int(p[0])
+        if kind == 2:
+            self._ov_heading = None
+            self._ov_bank_max = None
+            return MavResult.ACCEPTED
+        if kind not in (0, 1):
+            return MavResult.DENIED
+        if not (_finite(p[1]) and 0.0 <= p[1] < 360.0):
+            return MavResult.DENIED
+        self._ov_heading = math.radians(p[1])
+        self._ov_heading_is_cog = kind == 0
+        if _finite(p[2]) and p[2] > 0.0:
+            self._ov_bank_max = math.atan(p[2] / G)
+        else:
+            self._ov_bank_max = None
+        return MavResult.ACCEPTED
+
+    _COMMANDS: ClassVar[dict[int, Callable[..., int]]] = {
+        CMD_COMPONENT_ARM_DISARM: _cmd_arm,
+        CMD_DO_SET_MODE: _cmd_set_mode,
+        CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
+        CMD_DO_CHANGE_SPEED: _cmd_change_speed,
+        CMD_DO_SET_HOME: _cmd_set_home,
+        CMD_DO_REPOSITION: _cmd_reposition,
+        CMD_GUIDED_CHANGE_SPEED: _cmd_guided_speed,
+        CMD_GUIDED_CHANGE_ALTITUDE: _cmd_guided_alt,
+        CMD_GUIDED_CHANGE_HEADING: _cmd_guided_heading,
+    }
+
+    def set_position_target_alt(self, alt: float, frame: int) -> bool:
+        """SET_POSITION_TARGET_GLOBAL_INT in plane GUIDED: only the altitude is used."""
+        if self.mode != Mode.GUIDED or not _finite(alt):
+            return False
+        a = self._alt_from_frame(alt, frame)
+        if a is None:
+            return False
+        self._target_alt = a
+        return True
+
+    # ------------------------------------------------------------------ time
+    def advance_to(self, now: float) -> None:
+        """Advance simulated time to ``now`` (s), sub-stepping the physics."""
+        while self.now < now - 1e-12:
+            self.step(min(self.PHYSICS_DT, now - self.now))
+
+    def step(self, dt: float) -> None:
+        """Advance by ``dt`` seconds: failsafe, guidance, then the airframe."""
+        if dt <= 0.0 or self.crashed:
+            self.now += max(dt, 0.0)
+            return
+        self.now += dt
+        if not self.home_set and self.position_valid():
+            self._set_home_here()
+        self._check_failsafe()
+        self._guidance(dt)
+        self.model.step(dt)
+        if self.now >= self._next_gps_epoch:  # 10 Hz GPS: a new noise draw per fix
+            self._gps_noise = self.model.gps_noise()
+            self._next_gps_epoch = self.now + 0.1
+
+    def _set_home_here(self) -> None:
+        lat, lon, _ = self.model.geodetic()
+        self.home = (lat, lon, self.model.state.alt if self.model.state.on_ground else self.home[2])
+        self.home_set = True
+
+    def _check_failsafe(self) -> None:
+        enabl = int(self.params["FS_GCS_ENABL"])
+        if self.failsafe or self._gcs_last_seen is None or enabl not in (1, 3):
+            return
+        if enabl == 3 and self.mode != Mode.AUTO:
+            return
+        if self.now - self._gcs_last_seen <= self.params["FS_LONG_TIMEOUT"]:
+            return
+        self.failsafe = True
+        self.text(4, "GCS Failsafe On")
+        action = int(self.params["FS_LONG_ACTN"])
+        if self.mode in (Mode.GUIDED, Mode.AUTO):
+            if action == 1:
+                self._enter(Mode.RTL)
+            elif action == 2:
+                self._enter(Mode.FBWA)
+        elif self.mode in (Mode.MANUAL, Mode.FBWA, Mode.CIRCLE, Mode.LOITER):
+            if action == 2:
+                if self.mode != Mode.FBWA:
+                    self._enter(Mode.FBWA)
+            elif action != 3:
+                self._enter(Mode.RTL)
+
+    # ------------------------------------------------------------------ guidance
+    def _current_speed_target(self) -> float:
+        return self._ov_speed if self._ov_speed is not None else self._cruise
+
+    def _turn_to(self, course_des: float, use_cog: bool, bank_max: float,
+                 ff_rate: float = 0.0) -> float:
+        """Bank command to turn onto ``course_des`` (rad), first order with ~2.5 s."""
+        st = self.model.state
+        cur = self.model.course if use_cog else st.heading
+        err = _wrap_pi(course_des - cur)
+        rate = ff_rate + err / 2.5
+        v = max(st.airspeed, 1.0)
+        bank = math.atan(v * rate / G)
+        return max(-bank_max, min(bank_max, bank))
+
+    def _loiter_bank(self, bank_max: float) -> float:
+        """Bank command that converges onto the circle (target, radius, direction)."""
+        st = self.model.state
+        cn, ce = self._target_ne
+        dn, de = st.north - cn, st.east - ce
+        d = math.hypot(dn, de)
+        sgn = -1.0 if self._ccw else 1.0
+        r = self._radius
+        if d < 1e-6:
+            return 0.0
+        beta = math.atan2(de, dn)
+        course_des = beta + sgn * (math.pi / 2.0 + math.atan(3.0 * (d - r) / r))
+        v = max(st.airspeed, 1.0)
+        ff = sgn * v / r if d < 2.0 * r else 0.0
+        return self._turn_to(course_des, True, bank_max, ff)
+
+    def _guidance(self, dt: float) -> None:
+        st, cmd = self.model.state, self.model.cmd
+        bank_max = self.model.params.bank_max
+        # Speed target, with the GUIDED_CHANGE_SPEED slew.
+        if self._ov_speed is not None and self._ov_speed_target is not None:
+            if self._ov_speed_accel > 0.0:
+                step = self._ov_speed_accel * dt
+                d = self._ov_speed_target - self._ov_speed
+                self._ov_speed += max(-step, min(step, d))
+            else:
+                self._ov_speed = self._ov_speed_target
+        cmd.airspeed = self._current_speed_target()
+        alt_target = self._target_alt
+        if not self.armed:
+            cmd.throttle = False
+            cmd.bank = 0.0
+            cmd.climb_rate = 0.0
+            return
+        if st.on_ground:
+            # Only TAKEOFF mode starts a take-off roll; elsewhere the engine idles.
+            cmd.throttle = self.mode == Mode.TAKEOFF
+            cmd.bank = 0.0
+            cmd.climb_rate = self.model.params.climb_max if cmd.throttle else 0.0
+            cmd.airspeed = max(cmd.airspeed, self.model.params.airspeed_min)
+            return
+        cmd.throttle = True
+        m = self.mode
+        if m == Mode.TAKEOFF:
+            if not self._takeoff_done:
+                cmd.bank = self._turn_to(self._takeoff_heading, False, math.radians(10.0))
+                if st.alt >= alt_target - 2.0:
+                    self._takeoff_done = True
+                    self._target_ne = (st.north, st.east)
+            else:
+                cmd.bank = self._loiter_bank(bank_max)
+        elif m in (Mode.LOITER, Mode.RTL, Mode.AUTO):
+            cmd.bank = self._loiter_bank(bank_max)
+        elif m == Mode.GUIDED:
+            bmax = min(bank_max, self._ov_bank_max) if self._ov_bank_max else bank_max
+            if self._ov_heading is not None:
+                cmd.bank = self._turn_to(self._ov_heading, self._ov_heading_is_cog, bmax)
+            else:
+                cmd.bank = self._loiter_bank(bmax)
+            if self._ov_alt is not None:
+                if self._ov_alt_rate > 0.0:
+                    creep = 0.1 * self._ov_alt_rate * dt
+                    d = self._ov_alt - self._ov_alt_demand
+                    self._ov_alt_demand += max(-creep, min(creep, d))
+                    alt_target = self._ov_alt_demand
+                else:
+                    alt_target = self._ov_alt
+        elif m == Mode.CIRCLE:
+            cmd.bank = math.radians(15.0)
+        else:  # MANUAL / FBWA without sticks: wings level
+            cmd.bank = 0.0
+        # Altitude: first order (2 s) within the climb/sink limits.
+        cmd.climb_rate = (alt_target - st.alt) / 2.0
+
+    # ------------------------------------------------------------------ outputs
+    def truth(self) -> tuple[float, float, float]:
+        """True (lat deg, lon deg, alt m AMSL), without noise or glitch."""
+        return self.model.geodetic()
+
+    def telemetry(self) -> Telemetry:
+        """What the vehicle reports now (estimate = truth + GPS glitch + GPS noise)."""
+        m, st = self.model, self.model.state
+        since = max(self._since_boot(), 0.0)
+        valid = self.position_valid()
+        fix = self._gps_fix()
+        dn, de, du = self._gps_noise
+        gn, ge = self.gps_offset_ne
+        glat, glon, galt = m.geodetic(st.north + dn + gn, st.east + de + ge, st.alt + du)
+        vn, ve, vu = m.ground_velocity
+        lat, lon = (glat, glon) if valid else (0.0, 0.0)
+        alt = galt if valid else 0.0
+        return Telemetry(
+            time_s=self.now,
+            time_boot_ms=int(since * 1000.0),
+            time_unix_us=int((self.unix_epoch + self.now) * 1e6),
+            lat=lat, lon=lon, alt_amsl=alt,
+            alt_rel=(alt - self.home[2]) if valid else 0.0,
+            vn=vn, ve=ve, vd=-vu,
+            airspeed=st.airspeed,
+            groundspeed=math.hypot(vn, ve),
+            heading_deg=math.degrees(st.heading) % 360.0,
+            roll=st.bank, pitch=m.pitch, yaw=_wrap_pi(st.heading),
+            climb=vu,
+            throttle=(60 if self.model.cmd.throttle else 0) if self.armed else 0,
+            mode=int(self.mode), armed=self.armed,
+            fix_type=3 if fix else 1, satellites=12 if fix else 0,
+            position_valid=valid, home_set=self.home_set,
+            home_lat=self.home[0], home_lon=self.home[1], home_alt=self.home[2],
+            gps_lat=glat if fix else 0.0, gps_lon=glon if fix else 0.0,
+            gps_alt=galt if fix else 0.0,
+            failsafe=self.failsafe, flying=not st.on_ground,
+        )

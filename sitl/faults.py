@@ -1,0 +1,140 @@
+"""Fault injection for the stub vehicles: packet loss, link cut, vehicle lost, GPS glitch.
+
+A :class:`FaultPlan` is pure data plus a seeded random generator; the server consults it
+for every MAVLink packet (:meth:`FaultPlan.drop`) and applies scheduled events at the
+right simulated time (:meth:`FaultPlan.due`). Times are simulated seconds on the swarm
+clock. The same plan can be filled from the command line (:func:`parse_loss`,
+:func:`parse_at`, :func:`parse_glitch`) or from a test through its methods.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+
+
+@dataclass
+class GpsGlitch:
+    """Shift the reported position of ``sysid`` by (north, east) metres from ``start`` for
+    ``duration`` seconds (the truth is unchanged, so the estimate jumps)."""
+
+    sysid: int
+    start: float
+    north: float
+    east: float
+    duration: float = math.inf
+    active: bool = False
+
+
+@dataclass
+class FaultPlan:
+    """Faults per system id. ``loss`` is the probability (0..1) of dropping each MAVLink
+    packet in either direction; ``cut_at`` is when a vehicle's link goes silent (TCP stays
+    open, no byte flows either way, as a radio out of range); ``restore_at`` ends a cut;
+    ``kill_at`` is when a vehicle is lost (stops flying and serving, as if crashed)."""
+
+    loss: dict[int, float] = field(default_factory=dict)
+    cut_at: dict[int, float] = field(default_factory=dict)
+    restore_at: dict[int, float] = field(default_factory=dict)
+    kill_at: dict[int, float] = field(default_factory=dict)
+    glitches: list[GpsGlitch] = field(default_factory=list)
+    seed: int = 0
+    dropped: dict[int, int] = field(default_factory=dict)  # packets dropped, per sysid
+
+    def __post_init__(self) -> None:
+        self._rng = random.Random(self.seed)
+
+    # ---------------------------------------------------------------- test API
+    def set_loss(self, sysid: int, p: float) -> None:
+        """Drop each packet of ``sysid``'s link with probability ``p``."""
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"loss probability must be in [0, 1], got {p}")
+        self.loss[sysid] = p
+
+    def cut_link(self, sysid: int, at: float = 0.0, until: float | None = None) -> None:
+        """Silence ``sysid``'s link from simulated time ``at`` (until ``until``)."""
+        self.cut_at[sysid] = at
+        if until is not None:
+            self.restore_at[sysid] = until
+
+    def restore_link(self, sysid: int) -> None:
+        """End any cut of ``sysid``'s link now."""
+        self.cut_at.pop(sysid, None)
+        self.restore_at.pop(sysid, None)
+
+    def kill(self, sysid: int, at: float = 0.0) -> None:
+        """Lose vehicle ``sysid`` at simulated time ``at``."""
+        self.kill_at[sysid] = at
+
+    def gps_glitch(self, sysid: int, start: float, north: float, east: float,
+                   duration: float = math.inf) -> None:
+        """Schedule a GPS glitch (see :class:`GpsGlitch`)."""
+        self.glitches.append(GpsGlitch(sysid, start, north, east, duration))
+
+    # ---------------------------------------------------------------- queries
+    def link_up(self, sysid: int, now: float) -> bool:
+        """False while ``sysid``'s link is cut."""
+        t = self.cut_at.get(sysid)
+        if t is None or now < t:
+            return True
+        r = self.restore_at.get(sysid)
+        return r is not None and now >= r
+
+    def drop(self, sysid: int, now: float) -> bool:
+        """Whether one packet on ``sysid``'s link is lost (cut link or random loss)."""
+        lost = not self.link_up(sysid, now)
+        if not lost:
+            p = self.loss.get(sysid, 0.0)
+            lost = p > 0.0 and self._rng.random() < p
+        if lost:
+            self.dropped[sysid] = self.dropped.get(sysid, 0) + 1
+        return lost
+
+    def killed(self, sysid: int, now: float) -> bool:
+        """True once ``sysid`` is lost."""
+        t = self.kill_at.get(sysid)
+        return t is not None and now >= t
+
+    def gps_offset(self, sysid: int, now: float) -> tuple[float, float]:
+        """Sum of the active GPS glitches of ``sysid`` at ``now`` (north, east metres)."""
+        n = e = 0.0
+        for g in self.glitches:
+            if g.sysid == sysid and g.start <= now < g.start + g.duration:
+                n += g.north
+                e += g.east
+        return (n, e)
+
+
+def parse_loss(text: str) -> tuple[int, float]:
+    """``SYSID:P`` -> (sysid, probability)."""
+    sid, _, p = text.partition(":")
+    sysid, prob = int(sid), float(p)
+    if not 1 <= sysid <= 255 or not 0.0 <= prob <= 1.0:
+        raise ValueError(f"expected SYSID:P with 1<=SYSID<=255 and 0<=P<=1, got {text!r}")
+    return sysid, prob
+
+
+def parse_at(text: str) -> tuple[int, float]:
+    """``SYSID@T`` -> (sysid, simulated seconds)."""
+    sid, sep, t = text.partition("@")
+    if not sep:
+        raise ValueError(f"expected SYSID@T, got {text!r}")
+    sysid, at = int(sid), float(t)
+    if not 1 <= sysid <= 255 or not (math.isfinite(at) and at >= 0.0):
+        raise ValueError(f"expected SYSID@T with 1<=SYSID<=255 and T>=0, got {text!r}")
+    return sysid, at
+
+
+def parse_glitch(text: str) -> GpsGlitch:
+    """``SYSID@T:NORTH,EAST[:DURATION]`` (metres, seconds) -> :class:`GpsGlitch`."""
+    head, sep, rest = text.partition(":")
+    if not sep:
+        raise ValueError(f"expected SYSID@T:NORTH,EAST[:DURATION], got {text!r}")
+    sysid, at = parse_at(head)
+    parts = rest.split(":")
+    n, e = (float(x) for x in parts[0].split(","))
+    dur = float(parts[1]) if len(parts) > 1 else math.inf
+    if not (math.isfinite(n) and math.isfinite(e)) or dur <= 0.0:
+        raise ValueError(f"bad glitch {text!r}")
+    return GpsGlitch(sysid, at, n, e, dur)

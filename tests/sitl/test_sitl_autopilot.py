@@ -1,0 +1,185 @@
+"""The pure autopilot: ACKs, persistence, start-up, GCS failsafe, robustness to any input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sitl.autopilot import Autopilot, MavResult, Mode
+
+REL = 3  # MAV_FRAME_GLOBAL_RELATIVE_ALT
+ACC, DEN, UNS, FAIL = MavResult.ACCEPTED, MavResult.DENIED, MavResult.UNSUPPORTED, MavResult.FAILED
+
+
+def cmd(ap: Autopilot, c: int, *p: float, is_int: bool = False, frame: int = REL) -> int:
+    return ap.handle_command(c, tuple(p) + (0.0,) * (7 - len(p)), is_int=is_int, frame=frame,
+                             now=ap.now)
+
+
+def flying(mode: Mode = Mode.GUIDED, params: dict | None = None, **kw) -> Autopilot:
+    """A vehicle at TKOFF_ALT (30 m), then switched to ``mode``."""
+    ap = Autopilot(1, settle_s=5.0, params={"TKOFF_ALT": 30.0, **(params or {})}, **kw)
+    ap.advance_to(10.5)
+    assert ap.set_mode(Mode.TAKEOFF, ap.now) == ACC
+    assert cmd(ap, 400, 1) == ACC
+    ap.advance_to(ap.now + 30.0)
+    assert ap.telemetry().alt_rel == pytest.approx(30.0, abs=2.0)
+    assert ap.set_mode(mode, ap.now) == ACC
+    return ap
+
+
+def course(ap: Autopilot) -> float:
+    tm = ap.telemetry()
+    return math.degrees(math.atan2(tm.ve, tm.vn)) % 360.0
+
+
+def test_startup_position_and_arming() -> None:
+    ap = Autopilot(1)  # defaults: settle 20 s, arming 25 s after boot
+    ap.advance_to(10.0)
+    tm = ap.telemetry()
+    assert (tm.lat, tm.lon, tm.position_valid) == (0.0, 0.0, False)
+    assert tm.fix_type == 3  # the GPS has a fix; the estimator has not its origin yet
+    assert ap.set_mode(Mode.GUIDED, ap.now) == FAIL
+    ap.advance_to(21.0)
+    assert ap.telemetry().position_valid and ap.telemetry().lat != 0.0
+    assert cmd(ap, 400, 1) == FAIL  # pre-arm not yet passed
+    ap.advance_to(25.5)
+    assert cmd(ap, 400, 1) == ACC
+    assert ap.telemetry().armed
+    assert cmd(ap, 400, 7) == UNS
+
+
+def test_takeoff_climbs_to_tkoff_alt_and_circles() -> None:
+    ap = flying(Mode.TAKEOFF)
+    ap.advance_to(ap.now + 60.0)
+    tm = ap.telemetry()
+    assert tm.alt_rel == pytest.approx(30.0, abs=1.5)
+    assert tm.mode == Mode.TAKEOFF and abs(math.degrees(tm.roll)) > 10.0  # circling
+    assert cmd(ap, 400, 0) == FAIL  # no disarm in flight unless forced
+    assert cmd(ap, 400, 0, 21196) == ACC
+
+
+def test_guided_acks_as_arduplane() -> None:
+    ap = flying(Mode.LOITER)
+    for c, p in ((43000, (0, 25)), (43001, (0, 0, 0, 0, 0, 0, 50)), (43002, (0, 90, 5))):
+        assert cmd(ap, c, *p) == FAIL  # outside GUIDED
+    assert ap.set_mode(Mode.GUIDED, ap.now) == ACC
+    assert cmd(ap, 43000, 1, 25) == DEN  # ground speed type
+    assert cmd(ap, 43000, 0, 35) == FAIL  # above AIRSPEED_MAX
+    assert cmd(ap, 43000, 0, 5) == FAIL  # below AIRSPEED_MIN
+    assert cmd(ap, 43000, 0, 25) == ACC
+    assert cmd(ap, 43001, 0, 0, 0, 0, 0, 0, 0) == DEN  # altitude 0
+    assert cmd(ap, 43001, 0, 0, 0, 0, 0, 0, 60, is_int=True, frame=REL) == ACC
+    assert cmd(ap, 43002, 0, 360, 5) == DEN
+    assert cmd(ap, 43002, 3, 90, 5) == DEN
+    assert cmd(ap, 43002, 0, 90, 5) == ACC
+    assert cmd(ap, 43002, 2) == ACC  # release
+    assert cmd(ap, 192, 0, 0, 0, 0, 43.57, 1.49, 50) == UNS  # DO_REPOSITION as COMMAND_LONG
+    assert cmd(ap, 192, 0, 0, 0, 0, 43.57, 1.49, 50, is_int=True) == ACC
+    assert cmd(ap, 12345) == UNS
+
+
+def test_overrides_persist_until_mode_change() -> None:
+    ap = flying()
+    assert cmd(ap, 43002, 0, 90, 5) == ACC
+    assert cmd(ap, 43000, 0, 28) == ACC
+    assert cmd(ap, 178, 0, 15) == ACC  # DO_CHANGE_SPEED is masked by the override
+    ap.advance_to(ap.now + 20.0)
+    assert course(ap) == pytest.approx(90.0, abs=3.0)
+    assert ap.telemetry().airspeed == pytest.approx(28.0, abs=1.0)
+    ap.advance_to(ap.now + 120.0)  # a heading hold flies straight on forever
+    assert course(ap) == pytest.approx(90.0, abs=1.0)
+    assert ap.set_mode(Mode.GUIDED, ap.now) == ACC  # same mode: nothing changes
+    ap.advance_to(ap.now + 10.0)
+    assert course(ap) == pytest.approx(90.0, abs=1.0)
+    assert ap.set_mode(Mode.LOITER, ap.now) == ACC
+    assert ap.set_mode(Mode.GUIDED, ap.now) == ACC  # overrides gone: circles, cruise 15
+    ap.advance_to(ap.now + 30.0)
+    assert ap.telemetry().airspeed == pytest.approx(15.0, abs=1.0)
+    assert abs(math.degrees(ap.telemetry().roll)) > 10.0
+
+
+def test_reposition_from_loiter_needs_change_mode_flag() -> None:
+    ap = flying(Mode.LOITER)
+    lat, lon, _ = ap.model.geodetic(600.0, 0.0)
+    assert cmd(ap, 192, -1, 0, 0, 0, lat, lon, 40, is_int=True) == FAIL
+    assert cmd(ap, 192, -1, 1, 80, 0, lat, lon, 40, is_int=True) == ACC
+    assert ap.mode == Mode.GUIDED
+    ap.advance_to(ap.now + 120.0)
+    st_ = ap.model.state
+    d = math.hypot(st_.north - 600.0, st_.east)
+    assert d == pytest.approx(80.0, abs=8.0)  # circling the point at p3 = 80 m
+    assert ap.telemetry().alt_rel == pytest.approx(40.0, abs=2.0)
+
+
+def test_gcs_failsafe_only_gcs_sysid_counts() -> None:
+    ap = flying(params={"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1})
+    t = ap.now
+    ap.advance_to(t + 20.0)  # never seen the GCS: no failsafe
+    assert ap.mode == Mode.GUIDED and not ap.failsafe
+    for k in range(20):  # a companion heartbeating with its own sysid does not count
+        ap.gcs_heartbeat(1, ap.now)
+        ap.gcs_heartbeat(255, ap.now) if k == 0 else None
+        ap.advance_to(ap.now + 1.0)
+    assert ap.failsafe and ap.mode == Mode.RTL
+    ap.gcs_heartbeat(255, ap.now)
+    assert not ap.failsafe and ap.mode == Mode.RTL  # cleared, mode not restored
+
+
+def test_gcs_failsafe_continue_keeps_guided() -> None:
+    ap = flying(params={"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 0})
+    ap.gcs_heartbeat(255, ap.now)
+    ap.advance_to(ap.now + 6.0)
+    assert ap.failsafe and ap.mode == Mode.GUIDED  # "continue": ArduPlane flies on
+    ap2 = flying(Mode.LOITER, params={"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 0})
+    ap2.gcs_heartbeat(255, ap2.now)
+    ap2.advance_to(ap2.now + 6.0)
+    assert ap2.mode == Mode.RTL  # in LOITER "continue" still means RTL
+
+
+def test_set_mode_rejects_unknown() -> None:
+    ap = Autopilot(1, settle_s=0.0)
+    assert ap.set_mode(99) == FAIL
+    assert ap.set_mode(16) == FAIL
+    assert cmd(ap, 176, 0, 15) == UNS  # no custom-mode flag
+    assert cmd(ap, 176, 1, 15) == ACC
+
+
+def test_parameters() -> None:
+    ap = Autopilot(3)
+    assert ap.get_param("MAV_SYSID") == 3 and ap.get_param("SYSID_THISMAV") == 3
+    assert ap.set_param("AIRSPEED_MAX", 35)
+    assert ap.model.params.airspeed_max == 35
+    assert not ap.set_param("NOPE", 1)
+    assert not ap.set_param("TKOFF_ALT", math.nan)
+    assert ap.get_param("TKOFF_ALT") == 50.0
+
+
+finite_or_not = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                          st.sampled_from([0.0, 1.0, 2.0, -1.0, 21196.0, 359.9, 360.0]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(c=st.sampled_from([20, 22, 176, 178, 179, 192, 400, 43000, 43001, 43002, 0, 65535]),
+       p=st.tuples(*[finite_or_not] * 7), is_int=st.booleans(),
+       frame=st.sampled_from([0, 3, 5, 6, 10, 99]))
+def test_any_command_answers_and_keeps_flying(c, p, is_int, frame) -> None:
+    ap = _GUIDED
+    res = ap.handle_command(c, p, is_int=is_int, frame=frame, now=ap.now)
+    assert res in set(MavResult)
+    ap.advance_to(ap.now + 0.5)
+    tm = ap.telemetry()
+    assert all(math.isfinite(x) for x in (tm.lat, tm.lon, tm.alt_amsl, tm.airspeed, tm.roll))
+    if ap.mode != Mode.GUIDED or ap.model.state.on_ground:
+        _reset()
+
+
+def _reset() -> None:
+    global _GUIDED
+    _GUIDED = flying()
+
+
+_GUIDED = flying()

@@ -1,0 +1,70 @@
+"""``vl-sitl vehicles`` as a real process: ports, truth.csv, clean flag errors."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import pytest
+from conftest import Gcs, free_base_port
+
+pytestmark = pytest.mark.integration
+
+CMD = [sys.executable, "-c", "from sitl.cli import run; run()"]
+
+
+def test_vehicles_process_serves_and_writes_truth(tmp_path) -> None:
+    base = free_base_port(2)
+    truth = tmp_path / "truth.csv"
+    p = subprocess.Popen([*CMD, "vehicles", "-n", "2", "--base-port", str(base), "--speedup", "10",
+                          "--settle", "2", "--truth", str(truth), "--gps-noise", "1.5",
+                          "--wind", "5,270", "--loss", "2:0.1"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "2 vehicles" in p.stdout.readline()
+        gs = [Gcs(base), Gcs(base + 10)]
+        assert [g.target for g in gs] == [1, 2]
+        gs[0].wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat != 0, timeout=10)
+        for g in gs:
+            g.close()
+    finally:
+        p.terminate()
+        _, err = p.communicate(timeout=10)
+    assert p.returncode == 0, err
+    rows = list(csv.DictReader(truth.open()))
+    assert {int(r["sysid"]) for r in rows} == {1, 2}
+    assert len(rows) > 20
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["-n", "0"], "-n"),
+    (["--speedup", "-3"], "--speedup"),
+    (["--speedup", "fast"], "--speedup"),
+    (["--home", "95,0,0"], "--home"),
+    (["--wind", "5"], "--wind"),
+    (["--loss", "1:1.5"], "--loss"),
+    (["--cut", "1"], "--cut"),
+    (["--kill", "x@3"], "--kill"),
+    (["--gps-glitch", "1@3"], "--gps-glitch"),
+    (["--base-port", "70000"], "--base-port"),
+    (["-n", "100", "--base-port", "65000"], "--base-port"),
+])
+def test_flag_errors_are_one_line(args: list[str], flag: str) -> None:
+    r = subprocess.run([*CMD, "vehicles", *args], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_port_in_use_is_a_clean_error() -> None:
+    import socket
+    base = free_base_port(1)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", base))
+        s.listen()
+        r = subprocess.run([*CMD, "vehicles", "--base-port", str(base)], capture_output=True,
+                           text=True, timeout=30)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
