@@ -3,8 +3,9 @@
 Integrating the acceleration open-loop into a velocity command drifts (Euler steps of a
 rotating vector inflate the speed, and the autopilot's lag feeds back through the heading), so
 the conversion is made about the *measured* velocity, over the autopilot's response times:
-the along-track part changes the airspeed by a_t·tau_speed, the cross-track part asks for the
-turn rate a_n/V, held for tau_course. Every command is clipped to the envelope.
+the along-track part changes the airspeed by a_t·tau_speed, and the course is that of the
+velocity asked for tau_course ahead (a turn rate of a_n/V for small accelerations, a turn at the
+bank limit when the law asks to reverse). Every command is clipped to the envelope.
 """
 
 from __future__ import annotations
@@ -55,11 +56,15 @@ def acceleration_to_command(
         return GuidedCommand(mid, course, envelope.max_lateral_accel, altitude)
     tx, ty = vx / V, vy / V
     a_t = ax * tx + ay * ty
-    a_n = -ax * ty + ay * tx  # positive: acceleration to the left (counter-clockwise turn)
     speed = min(max(airspeed + a_t * link.tau_speed, envelope.airspeed_min), envelope.airspeed_max)
+    # The course of the velocity asked for one course-response time ahead. For small
+    # accelerations this is a turn rate of a_n/V; when the law asks to reverse (a fixed wing
+    # cannot brake through zero) it is a turn at the bank limit towards the asked velocity.
+    dx, dy = vx + ax * link.tau_course, vy + ay * link.tau_course
+    dpsi = math.atan2(tx * dy - ty * dx, tx * dx + ty * dy)  # left positive, in (-pi, pi]
     w_max = envelope.max_turn_rate(V)
-    w = min(max(a_n / V, -w_max), w_max)
-    course_math = math.atan2(ty, tx) + w * link.tau_course
+    dpsi = min(max(dpsi, -w_max * link.tau_course), w_max * link.tau_course)
+    course_math = math.atan2(ty, tx) + dpsi
     course = _deg360(90.0 - math.degrees(course_math))
     return GuidedCommand(speed, course, envelope.max_lateral_accel, altitude)
 

@@ -177,6 +177,9 @@ class AgentCore:
             omega0=s.omega0, gains=m.gains, constraint=constraint, simplified=m.gains.simplified,
             agents=[k],
         )[0]
+        if s.omega0 != 0.0:
+            acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
+                             m.V0, m.autopilot.tau_course)
         others = [
             tuple(p.kin.pos[i] + p.kin.vel[i] * p.age for i in range(3))
             for p in peers if p.age <= m.peers.timeout and p.sysid != self.sysid
@@ -192,6 +195,20 @@ class AgentCore:
         for kind in self.budget.due(cmd, now):
             actions.append(guided_command(kind, cmd))
         return Tick(d, total, avoid, cmd, tuple(actions), True)
+
+
+def _turn_back(acc: np.ndarray, rel: np.ndarray, vrel: np.ndarray, omega0: float, V0: float,
+               tau: float) -> np.ndarray:
+    """An agent circling the wrong way round cannot brake through zero as the double integrator
+    of law (3) would: ask for the tangent in the circling direction instead, which turns it."""
+    if (rel[0] * vrel[1] - rel[1] * vrel[0]) * omega0 >= 0.0:
+        return acc
+    r = float(np.hypot(rel[0], rel[1]))
+    if r < 1e-6:
+        return acc
+    sgn = 1.0 if omega0 > 0 else -1.0
+    tangent = sgn * np.array([-rel[1], rel[0]]) / r
+    return (V0 * tangent - vrel) / tau
 
 
 def guided_command(kind: str, cmd: GuidedCommand) -> MavCommand:
