@@ -17,7 +17,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/vl-sitl demo -n 3 --out runs/demo
+	$(BIN)/vl-sitl sim --mission examples/paper.toml --out runs/demo  # until `vl-sitl demo` lands (issue 6)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -49,13 +49,20 @@ def circling_acceleration(
 
 
 def waypoint_acceleration(pos: ArrayLike, vel: ArrayLike, target: ArrayLike, V0: float,
-                          K_v: float) -> Array:
-    """u_d of Phase 4: steer the VL's velocity to V0 towards the target waypoint."""
+                          K_v: float, a_max: float = float("inf")) -> Array:
+    """u_d of Phase 4: steer the VL's velocity to V0 towards the target waypoint.
+
+    |u_d| is capped at ``a_max``: the formation turns as a rigid body, so its outer member
+    needs (1 + r0·omega/V0) times the VL's speed, and a VL turning as hard as one aircraft
+    could would tear the formation apart at every waypoint.
+    """
     p = np.asarray(pos, dtype=float)
     d = np.asarray(target, dtype=float) - p
     dist = float(np.hypot(d[0], d[1]))
     desired = d / dist * V0 if dist > 1e-6 else np.zeros(2)
-    return K_v * (desired - np.asarray(vel, dtype=float))
+    u = K_v * (desired - np.asarray(vel, dtype=float))
+    n = float(np.hypot(u[0], u[1]))
+    return u * (a_max / n) if n > a_max else u
 
 
 def departure_point(center: ArrayLike, R0: float, direction: float, wp1: ArrayLike) -> Array:

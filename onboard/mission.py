@@ -152,6 +152,7 @@ class Gains:
     simplified: bool = True  # the flight-simplified law of Section IV-B
     K_vl_r: float = 0.05  # VL circling guidance (u_d of Phase 3): radial stiffness
     K_vl_v: float = 0.3  # VL guidance: velocity tracking (Phases 3 and 4)
+    vl_max_accel: float = 100.0  # m/s², cap on the VL's acceleration on the route
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,10 +170,10 @@ class Transitions:
 
     radius_tol: float = 5.0  # |r - r0| of every member, m
     potential_eps: float = 0.015  # U - U* below this (GPS noise alone gives ~0.008 at r0 = 17 m)
-    dwell_s: float = 5.0  # criteria held this long
+    dwell_s: float = 10.0  # criteria held this long
     sync_spread_deg: float = 12.0  # max phase distance from the team's mean in Phase 2
     xd_tol_deg: float = 10.0  # VL within this arc of X_d
-    formation_tol: float = 3.0  # |r - r0| of every member before leaving at X_d, m
+    formation_tol: float = 2.0  # |r - r0| of every member before leaving at X_d, m (settled formation)
     filter_s: float = 2.0  # s, low-pass on the criteria so that GPS noise does not reset a dwell
 
 

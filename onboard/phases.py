@@ -314,7 +314,7 @@ class PhaseManager:
             wps = m.route.waypoints
             if self.wp_index < len(wps):
                 u_d = guidance.waypoint_acceleration(
-                    pos, vel, wps[self.wp_index].as_tuple(), m.V0, g.K_vl_v
+                    pos, vel, wps[self.wp_index].as_tuple(), m.V0, g.K_vl_v, g.vl_max_accel
                 )
             else:  # route flown: the team circles the last waypoint in formation
                 u_d = guidance.circling_acceleration(

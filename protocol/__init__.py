@@ -1,0 +1,52 @@
+"""vlswarm wire protocol: signed compact messages, the Zenoh key space, swarm keys.
+
+Depends on nothing else of vlswarm. The codec (:mod:`protocol.messages`,
+:mod:`protocol.freshness`) is pure; only :mod:`protocol.zconfig` and
+:mod:`protocol.commander` touch Zenoh, and import it lazily.
+"""
+
+from .errors import REASONS, CodecError, KeyspaceError, LinkError, ProtocolError, SwarmKeyError
+from .freshness import Freshness, FreshnessConfig, Receiver
+from .messages import (
+    STATE_SIZE,
+    VERSION,
+    Ack,
+    AckResult,
+    AgentState,
+    CommandCode,
+    Event,
+    EventCode,
+    Message,
+    MsgType,
+    OperatorCommand,
+    decode,
+    encode,
+)
+from .signing import TAG_SIZE, Signer
+
+__all__ = [
+    "REASONS",
+    "STATE_SIZE",
+    "TAG_SIZE",
+    "VERSION",
+    "Ack",
+    "AckResult",
+    "AgentState",
+    "CodecError",
+    "CommandCode",
+    "Event",
+    "EventCode",
+    "Freshness",
+    "FreshnessConfig",
+    "KeyspaceError",
+    "LinkError",
+    "Message",
+    "MsgType",
+    "OperatorCommand",
+    "ProtocolError",
+    "Receiver",
+    "Signer",
+    "SwarmKeyError",
+    "decode",
+    "encode",
+]

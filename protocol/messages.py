@@ -1,0 +1,393 @@
+"""Wire formats: versioned, fixed-size little-endian binary layouts, each followed by a tag.
+
+Every payload is ``body || tag`` where ``body`` starts with three bytes common to all
+messages -- ``version`` (:data:`VERSION`), ``type`` (:class:`MsgType`), ``sender`` (MAVLink
+sysid 1..255 of the agent, or the operator's id) -- and ``tag`` is the 16-byte
+HMAC-SHA256-128 of :mod:`protocol.signing`. Sizes are fixed per type, so a payload of any
+other length is refused before any field is read.
+
+Layouts (``struct`` format, little-endian, no padding):
+
+=============== ======================================================= ===== =========
+message         fields                                                  body  with tag
+=============== ======================================================= ===== =========
+AgentState      ver type sysid phase | seq:u32 time_ms:u64 |             39    55 (<=64)
+                lat:i32 lon:i32 alt_mm:i32 | vn ve vd:i16 cm/s |
+                epoch:u16 command:u8 flags:u16
+OperatorCommand ver type sender code target | epoch:u16 seq:u32          23    39
+                time_ms:u64 param:i32
+Ack             ver type sysid code result phase cmd_sender |            27    43
+                epoch:u16 agent_epoch:u16 seq:u32 cmd_seq:u32 time_ms:u64
+Event           ver type sysid code phase | epoch:u16 seq:u32            55    71
+                time_ms:u64 value:i32 text:32s (UTF-8, NUL padded)
+=============== ======================================================= ===== =========
+
+Units follow MAVLink's GLOBAL_POSITION_INT so the daemon copies them without conversion:
+lat/lon in 1e-7 degree, altitude above mean sea level in millimetres, velocity North, East,
+Down in cm/s. ``time_ms`` is the sender's UNIX time in milliseconds (the autopilot's clock on
+an agent); with the per-sender ``seq`` it feeds the replay and staleness checks of
+:mod:`protocol.freshness`.
+
+``epoch`` counts operator commands: the operator gives each new command a fresh, larger
+epoch; every agent carries in its state the highest epoch it has adopted and the ``command``
+code that set it, so an agent that missed the command can follow its peers. ``flags`` is
+opaque here: the phase manager defines its bits.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Final
+
+from .errors import CodecError
+from .signing import TAG_SIZE, KeyLike, as_signer
+
+VERSION: Final[int] = 1
+MAX_PHASE: Final[int] = 4
+TEXT_SIZE: Final[int] = 32
+
+
+class MsgType(IntEnum):
+    """Second byte of every payload."""
+
+    STATE = 1
+    COMMAND = 2
+    ACK = 3
+    EVENT = 4
+
+
+class CommandCode(IntEnum):
+    """Operator commands. NONE appears only in states, before any command (epoch 0)."""
+
+    NONE = 0
+    GO = 1  # start phase 2 (transition), Section III-A
+    ABORT = 2  # stop coordinating, hold/loiter where you are
+    ABORT_RTL = 3  # stop coordinating, return to launch
+
+
+class AckResult(IntEnum):
+    """An agent's answer to a command."""
+
+    ACCEPTED = 0  # adopted (or already in that epoch)
+    REJECTED = 1  # authenticated and current, but refused by the phase manager
+    OUTDATED = 2  # the command's epoch is older than the one the agent is in
+
+
+class EventCode(IntEnum):
+    """Known event codes; any u8 decodes, so newer senders' codes do not break old GCSs."""
+
+    INFO = 0
+    PHASE_CHANGE = 1
+    WARNING = 2
+    ERROR = 3
+    PEER_JOIN = 4
+    PEER_LEAVE = 5
+    MISSION_COMPLETE = 6
+
+
+_STATE = struct.Struct("<BBBBIQiiihhhHBH")
+_COMMAND = struct.Struct("<BBBBBHIQi")
+_ACK = struct.Struct("<BBBBBBBHHIIQ")
+_EVENT = struct.Struct(f"<BBBBBHIQi{TEXT_SIZE}s")
+
+STATE_SIZE: Final[int] = _STATE.size + TAG_SIZE
+COMMAND_SIZE: Final[int] = _COMMAND.size + TAG_SIZE
+ACK_SIZE: Final[int] = _ACK.size + TAG_SIZE
+EVENT_SIZE: Final[int] = _EVENT.size + TAG_SIZE
+
+_SIZES: Final[dict[int, int]] = {
+    MsgType.STATE: STATE_SIZE,
+    MsgType.COMMAND: COMMAND_SIZE,
+    MsgType.ACK: ACK_SIZE,
+    MsgType.EVENT: EVENT_SIZE,
+}
+
+_I16 = (-32768, 32767)
+_I32 = (-(2**31), 2**31 - 1)
+
+
+def _clamp(x: float, lo_hi: tuple[int, int]) -> int:
+    lo, hi = lo_hi
+    return max(lo, min(hi, round(x)))
+
+
+def _check(cond: bool, what: str) -> None:
+    if not cond:
+        raise CodecError("decode", what)
+
+
+def _check_range(name: str, value: int, lo: int, hi: int) -> None:
+    # Used when *encoding*: a caller bug, not bad input, so a ValueError rather than CodecError.
+    if not isinstance(value, int) or not lo <= value <= hi:
+        raise ValueError(f"{name}={value!r} outside {lo}..{hi}")
+
+
+@dataclass(frozen=True, slots=True)
+class AgentState:
+    """One agent's state, published 10 times a second."""
+
+    sysid: int
+    seq: int
+    time_ms: int
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int
+    vn_cms: int
+    ve_cms: int
+    vd_cms: int
+    phase: int
+    epoch: int = 0
+    command: int = CommandCode.NONE
+    flags: int = 0
+
+    @property
+    def sender(self) -> int:
+        """The sysid (every message has a ``sender``)."""
+        return self.sysid
+
+    @property
+    def lat(self) -> float:
+        """Latitude, degrees."""
+        return self.lat_e7 * 1e-7
+
+    @property
+    def lon(self) -> float:
+        """Longitude, degrees."""
+        return self.lon_e7 * 1e-7
+
+    @property
+    def alt(self) -> float:
+        """Altitude above mean sea level, metres."""
+        return self.alt_mm * 1e-3
+
+    @property
+    def vel_ned(self) -> tuple[float, float, float]:
+        """Velocity North, East, Down in m/s."""
+        return (self.vn_cms * 0.01, self.ve_cms * 0.01, self.vd_cms * 0.01)
+
+    @property
+    def time_s(self) -> float:
+        """Timestamp, UNIX seconds."""
+        return self.time_ms * 1e-3
+
+    @classmethod
+    def from_si(
+        cls,
+        *,
+        sysid: int,
+        seq: int,
+        time_s: float,
+        lat: float,
+        lon: float,
+        alt: float,
+        vn: float,
+        ve: float,
+        vd: float,
+        phase: int,
+        epoch: int = 0,
+        command: int = CommandCode.NONE,
+        flags: int = 0,
+    ) -> AgentState:
+        """Build from degrees, metres, m/s and UNIX seconds (rounded; speeds clamped to int16)."""
+        return cls(
+            sysid=sysid,
+            seq=seq,
+            time_ms=round(time_s * 1000),
+            lat_e7=_clamp(lat * 1e7, _I32),
+            lon_e7=_clamp(lon * 1e7, _I32),
+            alt_mm=_clamp(alt * 1000, _I32),
+            vn_cms=_clamp(vn * 100, _I16),
+            ve_cms=_clamp(ve * 100, _I16),
+            vd_cms=_clamp(vd * 100, _I16),
+            phase=phase,
+            epoch=epoch,
+            command=command,
+            flags=flags,
+        )
+
+    def encode(self, key: KeyLike) -> bytes:
+        """``body || tag``; ValueError if a field is out of its range."""
+        _check_range("sysid", self.sysid, 1, 255)
+        _check_range("phase", self.phase, 0, MAX_PHASE)
+        _check_range("command", int(self.command), 0, max(CommandCode))
+        try:
+            body = _STATE.pack(
+                VERSION, MsgType.STATE, self.sysid, self.phase, self.seq, self.time_ms,
+                self.lat_e7, self.lon_e7, self.alt_mm, self.vn_cms, self.ve_cms, self.vd_cms,
+                self.epoch, int(self.command), self.flags,
+            )  # fmt: skip
+        except struct.error as e:
+            raise ValueError(f"AgentState field out of range: {e}") from e
+        return body + as_signer(key).tag(body)
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorCommand:
+    """An operator command; ``target`` 0 addresses the whole team."""
+
+    sender: int
+    code: int
+    epoch: int
+    seq: int
+    time_ms: int
+    target: int = 0
+    param: int = 0
+
+    def encode(self, key: KeyLike) -> bytes:
+        """``body || tag``; ValueError if a field is out of its range."""
+        _check_range("sender", self.sender, 1, 255)
+        _check_range("code", int(self.code), 1, max(CommandCode))
+        try:
+            body = _COMMAND.pack(
+                VERSION, MsgType.COMMAND, self.sender, int(self.code), self.target,
+                self.epoch, self.seq, self.time_ms, self.param,
+            )  # fmt: skip
+        except struct.error as e:
+            raise ValueError(f"OperatorCommand field out of range: {e}") from e
+        return body + as_signer(key).tag(body)
+
+
+@dataclass(frozen=True, slots=True)
+class Ack:
+    """An agent's reply to the command (cmd_sender, cmd_seq, epoch)."""
+
+    sysid: int
+    code: int
+    result: int
+    phase: int
+    cmd_sender: int
+    epoch: int
+    agent_epoch: int
+    seq: int
+    cmd_seq: int
+    time_ms: int
+
+    @property
+    def sender(self) -> int:
+        """The acking agent's sysid."""
+        return self.sysid
+
+    def encode(self, key: KeyLike) -> bytes:
+        """``body || tag``; ValueError if a field is out of its range."""
+        _check_range("sysid", self.sysid, 1, 255)
+        _check_range("code", int(self.code), 1, max(CommandCode))
+        _check_range("result", int(self.result), 0, max(AckResult))
+        _check_range("phase", self.phase, 0, MAX_PHASE)
+        try:
+            body = _ACK.pack(
+                VERSION, MsgType.ACK, self.sysid, int(self.code), int(self.result), self.phase,
+                self.cmd_sender, self.epoch, self.agent_epoch, self.seq, self.cmd_seq,
+                self.time_ms,
+            )  # fmt: skip
+        except struct.error as e:
+            raise ValueError(f"Ack field out of range: {e}") from e
+        return body + as_signer(key).tag(body)
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """A phase change, warning or other notable fact; ``text`` at most 32 UTF-8 bytes."""
+
+    sysid: int
+    code: int
+    phase: int
+    epoch: int
+    seq: int
+    time_ms: int
+    value: int = 0
+    text: str = ""
+
+    @property
+    def sender(self) -> int:
+        """The reporting agent's sysid."""
+        return self.sysid
+
+    def encode(self, key: KeyLike) -> bytes:
+        """``body || tag``; ValueError if a field is out of range or the text too long."""
+        _check_range("sysid", self.sysid, 1, 255)
+        _check_range("phase", self.phase, 0, MAX_PHASE)
+        raw = self.text.encode("utf-8")
+        if len(raw) > TEXT_SIZE or b"\x00" in raw:
+            raise ValueError(f"event text must be <= {TEXT_SIZE} UTF-8 bytes without NUL")
+        try:
+            body = _EVENT.pack(
+                VERSION, MsgType.EVENT, self.sysid, int(self.code), self.phase, self.epoch,
+                self.seq, self.time_ms, self.value, raw,
+            )  # fmt: skip
+        except struct.error as e:
+            raise ValueError(f"Event field out of range: {e}") from e
+        return body + as_signer(key).tag(body)
+
+
+Message = AgentState | OperatorCommand | Ack | Event
+
+
+def encode(msg: Message, key: KeyLike) -> bytes:
+    """Encode and sign any message (same as ``msg.encode(key)``)."""
+    return msg.encode(key)
+
+
+def decode(data: bytes, key: KeyLike) -> Message:
+    """Parse and authenticate one payload.
+
+    Returns an :class:`AgentState`, :class:`OperatorCommand`, :class:`Ack` or :class:`Event`;
+    raises only :class:`CodecError` with reason ``decode`` (wrong version, type, size or a
+    field out of range) or ``auth`` (the tag does not verify). The tag is checked before any
+    field beyond the three-byte header is interpreted.
+    """
+    try:
+        data = bytes(data)
+    except Exception as e:  # memoryview/bytearray/ZBytes-like are fine; anything else is not
+        raise CodecError("decode", f"not bytes: {type(data).__name__}") from e
+    n = len(data)
+    _check(n >= 3 + TAG_SIZE, f"truncated ({n} bytes)")
+    _check(data[0] == VERSION, f"unsupported version {data[0]}")
+    mtype = data[1]
+    size = _SIZES.get(mtype)
+    _check(size is not None, f"unknown message type {mtype}")
+    _check(n == size, f"type {mtype} must be {size} bytes, got {n}")
+    body, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
+    try:
+        signer = as_signer(key)
+    except Exception as e:  # a bad key is the caller's bug, but decode promises one error class
+        raise CodecError("auth", f"unusable key: {e}") from e
+    if not signer.verify(body, tag):
+        raise CodecError("auth", "tag does not verify")
+
+    if mtype == MsgType.STATE:
+        (_, _, sysid, phase, seq, time_ms, lat, lon, alt, vn, ve, vd, epoch, command,
+         flags) = _STATE.unpack(body)  # fmt: skip
+        _check(sysid != 0, "sysid 0")
+        _check(phase <= MAX_PHASE, f"phase {phase}")
+        _check(command in CommandCode._value2member_map_, f"command {command}")
+        _check(-900_000_000 <= lat <= 900_000_000, f"latitude {lat}")
+        _check(-1_800_000_000 <= lon <= 1_800_000_000, f"longitude {lon}")
+        return AgentState(sysid, seq, time_ms, lat, lon, alt, vn, ve, vd, phase, epoch,
+                          CommandCode(command), flags)  # fmt: skip
+    if mtype == MsgType.COMMAND:
+        _, _, sender, code, target, epoch, seq, time_ms, param = _COMMAND.unpack(body)
+        _check(sender != 0, "sender 0")
+        _check(code != 0 and code in CommandCode._value2member_map_, f"command code {code}")
+        return OperatorCommand(sender, CommandCode(code), epoch, seq, time_ms, target, param)
+    if mtype == MsgType.ACK:
+        (_, _, sysid, code, result, phase, cmd_sender, epoch, agent_epoch, seq, cmd_seq,
+         time_ms) = _ACK.unpack(body)  # fmt: skip
+        _check(sysid != 0, "sysid 0")
+        _check(code != 0 and code in CommandCode._value2member_map_, f"command code {code}")
+        _check(result in AckResult._value2member_map_, f"ack result {result}")
+        _check(phase <= MAX_PHASE, f"phase {phase}")
+        return Ack(sysid, CommandCode(code), AckResult(result), phase, cmd_sender, epoch,
+                   agent_epoch, seq, cmd_seq, time_ms)  # fmt: skip
+    # MsgType.EVENT (the size table admits no other type)
+    _, _, sysid, code, phase, epoch, seq, time_ms, value, raw = _EVENT.unpack(body)
+    _check(sysid != 0, "sysid 0")
+    _check(phase <= MAX_PHASE, f"phase {phase}")
+    raw = raw.rstrip(b"\x00")
+    _check(b"\x00" not in raw, "NUL inside event text")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise CodecError("decode", "event text is not UTF-8") from e
+    return Event(sysid, code, phase, epoch, seq, time_ms, value, text)

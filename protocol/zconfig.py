@@ -1,0 +1,106 @@
+"""Zenoh session configuration shared by the onboard peer link and the GCS.
+
+Two ways to configure a session:
+
+* a JSON5 file (``--zenoh-config F``), passed through to Zenoh untouched: peer, client or
+  router mode, endpoints, TLS/mTLS, user/password, ACL -- everything Zenoh supports, with
+  Zenoh's own documentation. Explicit ``listen``/``connect``/``mode`` given beside the file
+  override the file's (so one file can serve a whole team, each agent adding its listener).
+* the default: loopback only, peer mode, **multicast scouting off** (it would leak the swarm
+  onto every LAN the machine is on, and is unreliable in containers and CI), explicit TCP
+  endpoints, fast connection retries so peers started in any order find each other within a
+  fraction of a second, and a short transport lease so a crashed peer's liveliness token
+  disappears within a few seconds rather than Zenoh's default ten.
+
+The default endpoints follow :func:`loopback_endpoint`: agent ``k`` listens on
+``tcp/127.0.0.1:<base+k>`` and connects to every team member's port.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Final
+
+from .errors import LinkError
+
+if TYPE_CHECKING:  # zenoh is imported lazily: the codec must not need it
+    import zenoh
+
+DEFAULT_BASE_PORT: Final[int] = 17400
+DEFAULT_LEASE_MS: Final[int] = 3000
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How to open a Zenoh session.
+
+    ``config_file``: JSON5 Zenoh configuration, passed through (None: the loopback default).
+    ``mode``: "peer", "client" or "router"; None keeps the file's (or "peer" by default).
+    ``listen``/``connect``: endpoints such as ``tcp/127.0.0.1:17401``; empty keeps the file's.
+    ``lease_ms``: transport lease for the default config (how soon a dead peer is dropped).
+    """
+
+    config_file: str | None = None
+    mode: str | None = None
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    lease_ms: int = DEFAULT_LEASE_MS
+
+
+def loopback_endpoint(sysid: int, base_port: int = DEFAULT_BASE_PORT) -> str:
+    """The default listening endpoint of agent ``sysid`` on loopback."""
+    return f"tcp/127.0.0.1:{base_port + sysid}"
+
+
+def loopback_settings(
+    sysid: int | None, team: Iterable[int], base_port: int = DEFAULT_BASE_PORT
+) -> ZenohSettings:
+    """Default settings: listen on our own port (if we are an agent), connect to the team's."""
+    listen = () if sysid is None else (loopback_endpoint(sysid, base_port),)
+    connect = tuple(loopback_endpoint(k, base_port) for k in sorted(set(team)) if k != sysid)
+    return ZenohSettings(listen=listen, connect=connect)
+
+
+def make_config(settings: ZenohSettings) -> zenoh.Config:
+    """Build the ``zenoh.Config`` for ``settings``; :class:`LinkError` if it is unusable."""
+    import zenoh
+
+    try:
+        if settings.config_file is not None:
+            if not os.path.isfile(settings.config_file):
+                raise LinkError(f"zenoh config {settings.config_file}: no such file")
+            conf = zenoh.Config.from_file(settings.config_file)
+        else:
+            conf = zenoh.Config()
+            conf.insert_json5("mode", json.dumps(settings.mode or "peer"))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5(
+                "connect/retry",
+                '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}',
+            )
+            conf.insert_json5("transport/link/tx/lease", str(int(settings.lease_ms)))
+        if settings.mode is not None and settings.config_file is not None:
+            conf.insert_json5("mode", json.dumps(settings.mode))
+        if settings.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+        if settings.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    except LinkError:
+        raise
+    except Exception as e:  # zenoh raises ZError for a bad file or value
+        raise LinkError(f"invalid zenoh configuration: {e}") from e
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a Zenoh session (use it as a context manager); :class:`LinkError` on failure."""
+    import zenoh
+
+    conf = make_config(settings)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        raise LinkError(f"cannot open zenoh session: {e}") from e

@@ -1,0 +1,229 @@
+"""PeerLink's bookkeeping without a network: callbacks fed fake samples, a fake clock."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from onboard.peers import PeerLink, PeerLinkConfig
+from protocol import Ack, AckResult, AgentState, CommandCode, OperatorCommand, decode
+from protocol.keyspace import alive_key, cmd_key, state_key
+
+KEY = b"u" * 32
+SW = "unit"
+T0 = 1_700_000_000.0
+
+
+@dataclass
+class _Payload:
+    data: bytes
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Sample:
+    def __init__(self, key_expr: str, payload: _Payload | None, kind: object = None) -> None:
+        self.key_expr = key_expr
+        self.payload = payload
+        self.kind = zenoh.SampleKind.PUT if kind is None else kind
+
+
+class _Pub:
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def put(self, data: bytes) -> None:
+        self.sent.append(data)
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = T0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def make_link(**cfg: object) -> tuple[PeerLink, _Clock, _Pub]:
+    clock = _Clock()
+    link = PeerLink(PeerLinkConfig(swarm=SW, sysid=1, team=frozenset({1, 2, 3}), **cfg), KEY,  # type: ignore[arg-type]
+                    clock=clock)  # fmt: skip
+    pub = _Pub()
+    link._pub_state = link._pub_ack = link._pub_event = pub  # no session: capture the puts
+    return link, clock, pub
+
+
+def state(sysid: int, seq: int, t: float, epoch: int = 0, command: int = 0, phase: int = 1) -> bytes:
+    return AgentState(sysid, seq, round(t * 1000), 0, 0, 0, 0, 0, 0, phase, epoch,
+                      command).encode(KEY)  # fmt: skip
+
+
+def feed_state(link: PeerLink, sysid: int, data: bytes, key_sysid: int | None = None) -> None:
+    link._on_state(_Sample(state_key(SW, key_sysid or sysid), _Payload(data)))
+
+
+def feed_cmd(link: PeerLink, cmd: OperatorCommand) -> None:
+    link._on_command(_Sample(cmd_key(SW), _Payload(cmd.encode(KEY))))
+
+
+def test_view_ages_and_staleness() -> None:
+    link, clock, _ = make_link()
+    feed_state(link, 2, state(2, 1, T0 - 0.2))
+    feed_state(link, 3, state(3, 1, T0))
+    v = link.view()
+    assert set(v) == {2, 3} and v[2].age == pytest.approx(0.2) and v[3].age == pytest.approx(0)
+    clock.t = T0 + 0.9
+    assert set(link.view()) == {3}  # 2's state is now 1.1 s old
+    assert set(link.view(now=T0)) == {2, 3}
+    clock.t = T0 + 2
+    assert link.view() == {}
+
+
+def test_rejections_counted_per_reason() -> None:
+    link, _, _ = make_link()
+    good = state(2, 1, T0)
+    feed_state(link, 2, good)
+    feed_state(link, 2, good)  # replay
+    feed_state(link, 2, b"junk")  # decode
+    feed_state(link, 2, AgentState(2, 9, round(T0 * 1000), 0, 0, 0, 0, 0, 0, 1).encode(b"v" * 32))
+    feed_state(link, 7, state(7, 1, T0))  # foreign
+    feed_state(link, 2, state(2, 2, T0 + 3))  # future
+    feed_state(link, 2, state(2, 3, T0 - 3))  # stale
+    feed_state(link, 1, state(1, 1, T0))  # someone else claims our sysid
+    feed_state(link, 3, state(3, 1, T0), key_sysid=2)  # signed state of 3 on 2's key
+    link._on_state(_Sample(state_key(SW, 2), None))  # type: ignore[arg-type]  # unreadable
+    assert link.rejected() == {"decode": 3, "auth": 1, "foreign": 2, "future": 1, "stale": 1,
+                               "replay": 1}  # fmt: skip
+    assert set(link.view()) == {2}
+
+
+def test_command_adopted_acked_and_queued() -> None:
+    link, _, pub = make_link()
+    cmd = OperatorCommand(255, CommandCode.GO, 3, 1, round(T0 * 1000))
+    feed_cmd(link, cmd)
+    info = link.epoch_info()
+    assert (info.epoch, info.command, info.via, info.source) == (3, CommandCode.GO, "operator", 255)
+    assert link.take_commands() == [cmd] and link.take_commands() == []
+    assert pub.sent == []  # the callback never sends: acks go out from the daemon's thread
+    st = link.publish_state(lat=1, lon=2, alt=3, vn=0, ve=0, vd=0, phase=2)
+    assert st.epoch == 3 and st.command == CommandCode.GO  # the state relays the epoch
+    ack = decode(pub.sent[0], KEY)
+    assert isinstance(ack, Ack) and (ack.sysid, ack.epoch, ack.cmd_seq, ack.result) == (
+        1, 3, 1, AckResult.ACCEPTED)  # fmt: skip
+    assert isinstance(decode(pub.sent[1], KEY), AgentState)
+    # a resend of the same epoch: acked again, not re-queued
+    feed_cmd(link, OperatorCommand(255, CommandCode.GO, 3, 2, round(T0 * 1000) + 1))
+    assert link.take_commands() == []
+    # an older epoch: answered OUTDATED
+    feed_cmd(link, OperatorCommand(255, CommandCode.ABORT, 2, 3, round(T0 * 1000) + 2))
+    link.service()
+    results = [decode(d, KEY).result for d in pub.sent[2:]]  # type: ignore[union-attr]
+    assert results == [AckResult.ACCEPTED, AckResult.OUTDATED]
+    assert link.epoch_info().epoch == 3
+
+
+def test_commands_for_others_and_from_strangers() -> None:
+    link, _, _ = make_link(operators=frozenset({200}))
+    feed_cmd(link, OperatorCommand(255, CommandCode.GO, 1, 1, round(T0 * 1000)))  # not operator
+    assert link.rejected()["foreign"] == 1
+    feed_cmd(link, OperatorCommand(200, CommandCode.GO, 1, 2, round(T0 * 1000), target=2))
+    assert link.counters()["ignored"] == 1 and link.epoch_info().epoch == 0
+    feed_cmd(link, OperatorCommand(200, CommandCode.GO, 1, 3, round(T0 * 1000), target=1))
+    assert link.epoch_info().epoch == 1
+
+
+def test_manual_ack_mode() -> None:
+    link, _, pub = make_link(auto_ack=False)
+    cmd = OperatorCommand(255, CommandCode.GO, 1, 1, round(T0 * 1000))
+    feed_cmd(link, cmd)
+    link.service()
+    assert pub.sent == []
+    (got,) = link.take_commands()
+    link.ack(got, AckResult.REJECTED)
+    ack = decode(pub.sent[0], KEY)
+    assert isinstance(ack, Ack) and ack.result == AckResult.REJECTED
+    # a resend of the epoch already decided is answered without asking the daemon again
+    feed_cmd(link, OperatorCommand(255, CommandCode.GO, 1, 2, round(T0 * 1000) + 1))
+    link.service()
+    assert link.take_commands() == [] and len(pub.sent) == 2
+    assert decode(pub.sent[1], KEY).result == AckResult.REJECTED  # type: ignore[union-attr]
+
+
+def test_epoch_followed_from_peer_state() -> None:
+    link, _, _ = make_link()
+    feed_state(link, 2, state(2, 1, T0, epoch=4, command=CommandCode.GO, phase=2))
+    info = link.epoch_info()
+    assert (info.epoch, info.command, info.via, info.source) == (4, CommandCode.GO, "peer", 2)
+    # an older or equal epoch never moves it back
+    feed_state(link, 3, state(3, 1, T0, epoch=2, command=CommandCode.ABORT))
+    assert link.epoch_info().epoch == 4
+    # a forged newer epoch does nothing
+    feed_state(link, 3, AgentState(3, 2, round(T0 * 1000), 0, 0, 0, 0, 0, 0, 1, 9,
+                                   CommandCode.ABORT).encode(b"f" * 32))  # fmt: skip
+    assert link.epoch_info().epoch == 4
+
+
+def test_membership_events() -> None:
+    link, _, _ = make_link()
+
+    def alive(sysid: int, kind: object) -> None:
+        link._on_alive(_Sample(alive_key(SW, sysid), _Payload(b""), kind))
+
+    alive(2, zenoh.SampleKind.PUT)
+    alive(2, zenoh.SampleKind.PUT)  # duplicate: one join
+    alive(1, zenoh.SampleKind.PUT)  # our own token: not news
+    alive(9, zenoh.SampleKind.PUT)  # outside the team
+    feed_state(link, 2, state(2, 1, T0))
+    assert link.members() == {2} and link.view()[2].alive
+    alive(2, zenoh.SampleKind.DELETE)
+    assert link.members() == frozenset() and 2 not in link.view()
+    assert [(e.kind, e.sysid) for e in link.take_membership_events()] == [("join", 2),
+                                                                          ("leave", 2)]
+    c = link.counters()
+    assert (c["joins"], c["leaves"]) == (1, 1)
+
+
+def test_publish_without_session_counts_errors() -> None:
+    link = PeerLink(PeerLinkConfig(swarm=SW, sysid=1), KEY)
+    link.publish_state(lat=0, lon=0, alt=0, vn=0, ve=0, vd=0, phase=0)
+    assert link.counters()["send_errors"] == 1
+    with pytest.raises(ValueError):
+        link.publish_state(lat=0, lon=0, alt=0, vn=0, ve=0, vd=0, phase=5)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError):
+        PeerLinkConfig(swarm="bad/name", sysid=1)
+    with pytest.raises(ValueError):
+        PeerLinkConfig(swarm="ok", sysid=0)
+
+
+def test_a_bug_in_a_callback_is_contained(monkeypatch: pytest.MonkeyPatch) -> None:
+    link, _, _ = make_link()
+
+    def boom(*_a: object) -> None:
+        raise RuntimeError("bug")
+
+    monkeypatch.setattr(link._rx, "accept", boom)
+    feed_state(link, 2, state(2, 1, T0))  # must not raise into Zenoh's thread
+    assert link.counters()["callback_errors"] == 1
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=100), st.sampled_from(["state", "cmd"]))
+def test_fuzz_callbacks_only_count(data: bytes, where: str) -> None:
+    """Random payloads on the state or command key: dropped and counted, nothing raised."""
+    link, _, pub = make_link()
+    if where == "state":
+        feed_state(link, 2, data)
+    else:
+        link._on_command(_Sample(cmd_key(SW), _Payload(data)))
+    c = link.counters()
+    assert c["callback_errors"] == 0
+    assert c["decode"] + c["auth"] == 1
+    assert link.view() == {} and link.epoch_info().epoch == 0 and pub.sent == []
