@@ -8,11 +8,15 @@ where every agent runs the full core each tick).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
-from onboard.mission import load
-from sitl.sim import SimConfig, Simulation
+# Run as a script, bench/ comes first on sys.path and bench/sitl.py would shadow the sitl package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from onboard.mission import load  # noqa: E402
+from sitl.sim import SimConfig, Simulation  # noqa: E402
 
 PAPER = Path(__file__).resolve().parents[1] / "examples" / "paper.toml"
 TARGETS = {3: 100.0, 100: 5.0}

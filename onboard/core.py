@@ -16,7 +16,17 @@ from onboard import coordination as co
 from onboard.anticollision import avoidance_acceleration
 from onboard.commands import CommandBudget, GuidedCommand, acceleration_to_command
 from onboard.mission import Mission
-from onboard.phases import Decision, Flag, Kinematics, OperatorCommand, PeerState, Phase, PhaseManager
+from onboard.phases import (
+    Decision,
+    Flag,
+    Kinematics,
+    OperatorCommand,
+    PeerState,
+    Phase,
+    PhaseManager,
+    extrapolated,
+    live_peers,
+)
 
 # MAVLink numbers the core speaks (ArduPlane's; see DESIGN.md).
 CMD_DO_SET_MODE = 176
@@ -81,6 +91,7 @@ class TakeoffSequencer:
     wp0_radius: float = 20.0
     state: str = "wait_position"
     _last_try: float = -math.inf
+    _repositioned: bool = False  # DO_REPOSITION to WP0 sent at least once
 
     def step(self, now: float, own: OwnState) -> tuple[list[MavCommand], bool]:
         """Commands to send now, and whether Phase 0 is over (the aircraft is at WP0)."""
@@ -104,18 +115,17 @@ class TakeoffSequencer:
                     out.append(MavCommand(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)))
         if self.state == "climb" and own.pos[2] >= self.climb_fraction * layer:
             self.state = "goto_wp0"
-            self._last_try = -math.inf
             retry = True
         if self.state == "goto_wp0":
-            if own.mode == MODE_GUIDED and self._last_try > -math.inf:
-                wp0 = m.waiting.wp0
+            wp0 = m.waiting.wp0
+            if own.mode == MODE_GUIDED and self._repositioned:
                 # The autopilot circles WP0 at R0 once there: arriving on that circle is arriving.
                 reach = m.waiting.R0 + self.wp0_radius
                 if math.hypot(own.pos[0] - wp0.east, own.pos[1] - wp0.north) <= reach:
                     self.state = "done"
             elif retry:
                 self._last_try = now
-                wp0 = m.waiting.wp0
+                self._repositioned = True
                 lat, lon, _ = m.origin.to_geodetic(wp0.east, wp0.north, 0.0)
                 ccw = 1.0 if m.waiting.direction > 0 else 0.0
                 out.append(MavCommand(
@@ -163,7 +173,7 @@ class AgentCore:
             # Not ours to fly: Phase 0 is the autopilot's, and a pilot's or a failsafe's mode
             # change is respected rather than fought.
             flags = d.flags | (Flag.HOLD if d.phase != Phase.TAKEOFF else 0)
-            d = _replace_flags(d, flags)
+            d = replace(d, flags=int(flags))
             return Tick(d, zero, zero, None, tuple(actions), False)
 
         s = d.setting
@@ -180,10 +190,7 @@ class AgentCore:
         if s.omega0 != 0.0:
             acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
                              m.V0, m.autopilot.tau_course)
-        others = [
-            tuple(p.kin.pos[i] + p.kin.vel[i] * p.age for i in range(3))
-            for p in peers if p.age <= m.peers.timeout and p.sysid != self.sysid
-        ]
+        others = [extrapolated(p) for p in live_peers(peers, self.sysid, m.peers.timeout)]
         avoid = (
             avoidance_acceleration(own.pos, np.array(others), m.safety.radius, m.safety.gain)
             if others else zero
@@ -220,7 +227,3 @@ def guided_command(kind: str, cmd: GuidedCommand) -> MavCommand:
     # DESIGN.md: a nonzero rate only creeps on ArduPlane; 0 climbs at the TECS limit.
     return MavCommand(CMD_GUIDED_CHANGE_ALTITUDE, (0.0, 0.0, 0.0, 0, 0, 0, cmd.altitude),
                       is_int=True, frame=FRAME_GLOBAL_INT)
-
-
-def _replace_flags(d: Decision, flags: int) -> Decision:
-    return replace(d, flags=int(flags))

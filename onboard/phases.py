@@ -82,6 +82,17 @@ class PeerState:
     age: float  # s since the peer produced it
 
 
+def extrapolated(p: PeerState) -> tuple[float, float, float]:
+    """A peer's position now: its state is ``age`` old, so carry it along its velocity."""
+    (px, py, pz), (vx, vy, vz) = p.kin.pos, p.kin.vel
+    return (px + vx * p.age, py + vy * p.age, pz + vz * p.age)
+
+
+def live_peers(peers: list[PeerState], sysid: int, timeout: float) -> list[PeerState]:
+    """The peers other than ``sysid`` heard within ``timeout``."""
+    return [p for p in peers if p.age <= timeout and p.sysid != sysid]
+
+
 @dataclass(frozen=True, slots=True)
 class Setting:
     """Table I for the live team: which law, which pattern, which circle, which VL."""
@@ -173,7 +184,7 @@ class PhaseManager:
     ) -> Decision:
         m = self.mission
         events: list[str] = []
-        live = [p for p in peers if p.age <= m.peers.timeout and p.sysid != self.sysid]
+        live = live_peers(peers, self.sysid, m.peers.timeout)
 
         # 1. Operator command with a fresh epoch.
         if command is not None and command.epoch > self.epoch:
@@ -218,10 +229,7 @@ class PhaseManager:
         setting = self.setting(sorted([self.sysid, *(p.sysid for p in members)]))
         pos = {self.sysid: own}
         for p in members:
-            # Peers' states are `age` old: extrapolate along their velocity.
-            px, py, pz = p.kin.pos
-            vx, vy, vz = p.kin.vel
-            pos[p.sysid] = Kinematics((px + vx * p.age, py + vy * p.age, pz + vz * p.age), p.kin.vel)
+            pos[p.sysid] = Kinematics(extrapolated(p), p.kin.vel)
         X = np.array([pos[s].pos[:2] for s in setting.members], dtype=float)
         V = np.array([pos[s].vel[:2] for s in setting.members], dtype=float)
         vl = self._virtual_leader(setting, X, V)

@@ -124,6 +124,15 @@ def _check_range(name: str, value: int, lo: int, hi: int) -> None:
         raise ValueError(f"{name}={value!r} outside {lo}..{hi}")
 
 
+def _seal(layout: struct.Struct, what: str, key: KeyLike, *fields: object) -> bytes:
+    """Pack ``fields`` with ``layout`` and append the tag: ``body || tag``."""
+    try:
+        body = layout.pack(*fields)
+    except struct.error as e:
+        raise ValueError(f"{what} field out of range: {e}") from e
+    return body + as_signer(key).tag(body)
+
+
 @dataclass(frozen=True, slots=True)
 class AgentState:
     """One agent's state, published 10 times a second."""
@@ -212,15 +221,12 @@ class AgentState:
         _check_range("sysid", self.sysid, 1, 255)
         _check_range("phase", self.phase, 0, MAX_PHASE)
         _check_range("command", int(self.command), 0, max(CommandCode))
-        try:
-            body = _STATE.pack(
-                VERSION, MsgType.STATE, self.sysid, self.phase, self.seq, self.time_ms,
-                self.lat_e7, self.lon_e7, self.alt_mm, self.vn_cms, self.ve_cms, self.vd_cms,
-                self.epoch, int(self.command), self.flags,
-            )  # fmt: skip
-        except struct.error as e:
-            raise ValueError(f"AgentState field out of range: {e}") from e
-        return body + as_signer(key).tag(body)
+        return _seal(
+            _STATE, "AgentState", key,
+            VERSION, MsgType.STATE, self.sysid, self.phase, self.seq, self.time_ms,
+            self.lat_e7, self.lon_e7, self.alt_mm, self.vn_cms, self.ve_cms, self.vd_cms,
+            self.epoch, int(self.command), self.flags,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -239,14 +245,11 @@ class OperatorCommand:
         """``body || tag``; ValueError if a field is out of its range."""
         _check_range("sender", self.sender, 1, 255)
         _check_range("code", int(self.code), 1, max(CommandCode))
-        try:
-            body = _COMMAND.pack(
-                VERSION, MsgType.COMMAND, self.sender, int(self.code), self.target,
-                self.epoch, self.seq, self.time_ms, self.param,
-            )  # fmt: skip
-        except struct.error as e:
-            raise ValueError(f"OperatorCommand field out of range: {e}") from e
-        return body + as_signer(key).tag(body)
+        return _seal(
+            _COMMAND, "OperatorCommand", key,
+            VERSION, MsgType.COMMAND, self.sender, int(self.code), self.target,
+            self.epoch, self.seq, self.time_ms, self.param,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -275,15 +278,12 @@ class Ack:
         _check_range("code", int(self.code), 1, max(CommandCode))
         _check_range("result", int(self.result), 0, max(AckResult))
         _check_range("phase", self.phase, 0, MAX_PHASE)
-        try:
-            body = _ACK.pack(
-                VERSION, MsgType.ACK, self.sysid, int(self.code), int(self.result), self.phase,
-                self.cmd_sender, self.epoch, self.agent_epoch, self.seq, self.cmd_seq,
-                self.time_ms,
-            )  # fmt: skip
-        except struct.error as e:
-            raise ValueError(f"Ack field out of range: {e}") from e
-        return body + as_signer(key).tag(body)
+        return _seal(
+            _ACK, "Ack", key,
+            VERSION, MsgType.ACK, self.sysid, int(self.code), int(self.result), self.phase,
+            self.cmd_sender, self.epoch, self.agent_epoch, self.seq, self.cmd_seq,
+            self.time_ms,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -311,14 +311,11 @@ class Event:
         raw = self.text.encode("utf-8")
         if len(raw) > TEXT_SIZE or b"\x00" in raw:
             raise ValueError(f"event text must be <= {TEXT_SIZE} UTF-8 bytes without NUL")
-        try:
-            body = _EVENT.pack(
-                VERSION, MsgType.EVENT, self.sysid, int(self.code), self.phase, self.epoch,
-                self.seq, self.time_ms, self.value, raw,
-            )  # fmt: skip
-        except struct.error as e:
-            raise ValueError(f"Event field out of range: {e}") from e
-        return body + as_signer(key).tag(body)
+        return _seal(
+            _EVENT, "Event", key,
+            VERSION, MsgType.EVENT, self.sysid, int(self.code), self.phase, self.epoch,
+            self.seq, self.time_ms, self.value, raw,
+        )  # fmt: skip
 
 
 Message = AgentState | OperatorCommand | Ack | Event

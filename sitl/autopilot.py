@@ -721,15 +721,23 @@ class Autopilot:
         """True (lat deg, lon deg, alt m AMSL), without noise or glitch."""
         return self.model.geodetic()
 
+    def estimate_local(self) -> tuple[float, float, float]:
+        """The position estimate (north, east m from home; alt m AMSL): truth + glitch + noise.
+
+        The in-process simulator reads it directly, saving a geodetic round trip per tick.
+        """
+        st = self.model.state
+        dn, de, du = self._gps_noise
+        gn, ge = self.gps_offset_ne
+        return (st.north + dn + gn, st.east + de + ge, st.alt + du)
+
     def telemetry(self) -> Telemetry:
-        """What the vehicle reports now (estimate = truth + GPS glitch + GPS noise)."""
+        """What the vehicle reports now (the estimate of :meth:`estimate_local`, geodetic)."""
         m, st = self.model, self.model.state
         since = max(self._since_boot(), 0.0)
         valid = self.position_valid()
         fix = self._gps_fix()
-        dn, de, du = self._gps_noise
-        gn, ge = self.gps_offset_ne
-        glat, glon, galt = m.geodetic(st.north + dn + gn, st.east + de + ge, st.alt + du)
+        glat, glon, galt = m.geodetic(*self.estimate_local())
         vn, ve, vu = m.ground_velocity
         lat, lon = (glat, glon) if valid else (0.0, 0.0)
         alt = galt if valid else 0.0

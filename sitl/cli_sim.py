@@ -7,9 +7,9 @@ import sys
 import time
 
 from onboard.mission import MissionError, load
-from sitl.cli_vehicles import _nonneg, _wind, _wrap
+from sitl.cli_vehicles import _count, _nonneg, _wind, _wrap
 from sitl.faults import parse_at
-from sitl.sim import SimConfig, Simulation
+from sitl.sim import SimConfig, Simulation, team_mission
 
 HELP = "fly a mission file in lockstep (vehicles + the daemon's core + an in-memory peer bus)"
 
@@ -21,16 +21,9 @@ def _probability(text: str) -> float:
     return v
 
 
-def _team_size(text: str) -> int:
-    v = int(text)
-    if not 1 <= v <= 250:
-        raise argparse.ArgumentTypeError(f"must be an integer in 1..250, got {text!r}")
-    return v
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mission", required=True, metavar="FILE", help="mission file (TOML)")
-    p.add_argument("-n", type=_wrap(_team_size), default=None, metavar="N",
+    p.add_argument("-n", type=_wrap(_count), default=None, metavar="N",
                    help="team size (default: the mission's team; otherwise sysids 1..N)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--latency", type=_wrap(_nonneg), default=0.0, metavar="MS", help="peer bus latency")
@@ -53,7 +46,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"vl-sitl sim: {e}", file=sys.stderr)
         return 2
     n = args.n or mission.team.n
-    sysids = mission.team.sysids if n == mission.team.n else tuple(range(1, n + 1))
+    sysids = team_mission(mission, n).team.sysids
     for flag, items in (("--kill", args.kill), ("--join", args.join)):
         for sysid, _ in items:
             if sysid not in sysids:

@@ -118,7 +118,7 @@ class FlightRecord:
         for p in (1, 2, 3, 4):
             for t in sorted(by_t):
                 ph = by_t[t]
-                if ph and all(v >= p for v in ph.values()) and len(ph) >= 1:
+                if ph and all(v >= p for v in ph.values()):
                     out[str(p)] = t
                     break
         return out

@@ -91,6 +91,7 @@ class Simulation:
             self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot))
         self.kills = dict(cfg.kills)
         self.record = FlightRecord(m, cfg.n)
+        self._by_id = {a.sysid: a for a in self.agents}
         self._bus: list[tuple[float, int, int, int, PeerState, float]] = []  # heap
         self._seq = 0
         self.go_epoch: int | None = None
@@ -115,9 +116,10 @@ class Simulation:
                 if not a.alive(now):
                     continue
                 own = self._own(a, now)
+                # States are published with age 0: their age is the time since they were sent.
                 peers = [
-                    replace(s, age=now - t_sent + s.age) for (t_sent, s) in a.inbox.values()
-                    if now - t_sent + s.age <= m.peers.timeout
+                    replace(s, age=now - t_sent) for (t_sent, s) in a.inbox.values()
+                    if now - t_sent <= m.peers.timeout
                 ]
                 tick = a.core.step(now, own, peers, a.pending_cmd)
                 a.pending_cmd = None
@@ -139,15 +141,23 @@ class Simulation:
         return self.record
 
     def _own(self, a: _Agent, now: float) -> OwnState:
-        tm = a.ap.telemetry()
-        m = self.mission
-        if tm.position_valid:
-            e, n, u = m.origin.to_enu(tm.lat, tm.lon, tm.alt_amsl)
+        """What the daemon's MAVLink adapter would make of the telemetry.
+
+        Every vehicle's home is the mission origin, so the model's local frame is the mission's
+        ENU frame: the estimate is read there, without a geodetic round trip per tick.
+        """
+        ap = a.ap
+        valid = ap.position_valid()
+        if valid:
+            n, e, alt = ap.estimate_local()
+            pos = (e, n, alt - self.mission.origin.alt)
         else:
-            e = n = u = 0.0
+            pos = (0.0, 0.0, 0.0)
+        vn, ve, vu = ap.model.ground_velocity
+        st = ap.model.state
         return OwnState(
-            t=now, pos=(e, n, u), vel=(tm.ve, tm.vn, -tm.vd), airspeed=tm.airspeed, mode=tm.mode,
-            armed=tm.armed, position_valid=tm.position_valid, flying=tm.flying,
+            t=now, pos=pos, vel=(ve, vn, vu), airspeed=st.airspeed, mode=int(ap.mode), armed=ap.armed,
+            position_valid=valid, flying=not st.on_ground,
         )
 
     def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick) -> None:
@@ -167,10 +177,9 @@ class Simulation:
             heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, b.sysid, st, now))
 
     def _deliver(self, now: float) -> None:
-        by_id = {a.sysid: a for a in self.agents}
         while self._bus and self._bus[0][0] <= now + 1e-9:
             _, _, src, dst, st, t_sent = heapq.heappop(self._bus)
-            b = by_id[dst]
+            b = self._by_id[dst]
             prev = b.inbox.get(src)
             if prev is None or prev[0] < t_sent:  # the peer layer drops what is older (replay)
                 b.inbox[src] = (t_sent, st)
