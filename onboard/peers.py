@@ -46,6 +46,7 @@ from protocol.messages import (
     CommandCode,
     Event,
     OperatorCommand,
+    Status,
 )
 from protocol.signing import KeyLike, as_signer
 from protocol.zconfig import ZenohSettings, loopback_settings, open_session
@@ -178,6 +179,7 @@ class PeerLink:
         self._pub_state: Any | None = None
         self._pub_ack: Any | None = None
         self._pub_event: Any | None = None
+        self._pub_status: Any | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> PeerLink:
@@ -226,7 +228,12 @@ class PeerLink:
                 congestion_control=zenoh.CongestionControl.DROP,
                 reliability=zenoh.Reliability.RELIABLE,
             )
-            self._entities += [self._pub_state, self._pub_ack, self._pub_event]
+            self._pub_status = s.declare_publisher(
+                keyspace.status_key(cfg.swarm, cfg.sysid),
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.BEST_EFFORT,  # ~1 Hz; the next one replaces it
+            )
+            self._entities += [self._pub_state, self._pub_ack, self._pub_event, self._pub_status]
             remote = zenoh.Locality.REMOTE  # our own puts are not news
             self._entities.append(
                 s.declare_subscriber(
@@ -314,6 +321,18 @@ class PeerLink:
             seq, phase, epoch = self._seq, self._phase, self._epoch.epoch
         ev = Event(self.config.sysid, code, phase, epoch, seq, self._now_ms(), value, text)
         self._put(self._pub_event, ev.encode(self._signer))
+
+    def publish_status(self, **fields: Any) -> Status:
+        """Sign and publish our health (:meth:`protocol.messages.Status.from_si` fields, less
+        sysid/seq/time_s/phase/rejected, which the link fills in); return what was sent."""
+        with self._lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            seq, phase = self._seq, self._phase
+        st = Status.from_si(
+            sysid=self.config.sysid, seq=seq, time_s=self._clock(), phase=phase, rejected=self.rejected(), **fields
+        )
+        self._put(self._pub_status, st.encode(self._signer))
+        return st
 
     def service(self) -> None:
         """Send pending acks (called by :meth:`publish_state`; call it if you do not publish)."""

@@ -9,6 +9,7 @@ from .errors import REASONS, CodecError, KeyspaceError, LinkError, ProtocolError
 from .freshness import Freshness, FreshnessConfig, Receiver
 from .messages import (
     STATE_SIZE,
+    STATUS_SIZE,
     VERSION,
     Ack,
     AckResult,
@@ -16,9 +17,11 @@ from .messages import (
     CommandCode,
     Event,
     EventCode,
+    Health,
     Message,
     MsgType,
     OperatorCommand,
+    Status,
     decode,
     encode,
 )
@@ -27,6 +30,7 @@ from .signing import TAG_SIZE, Signer
 __all__ = [
     "REASONS",
     "STATE_SIZE",
+    "STATUS_SIZE",
     "TAG_SIZE",
     "VERSION",
     "Ack",
@@ -38,6 +42,7 @@ __all__ = [
     "EventCode",
     "Freshness",
     "FreshnessConfig",
+    "Health",
     "KeyspaceError",
     "LinkError",
     "Message",
@@ -46,6 +51,7 @@ __all__ = [
     "ProtocolError",
     "Receiver",
     "Signer",
+    "Status",
     "SwarmKeyError",
     "decode",
     "encode",

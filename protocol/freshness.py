@@ -19,7 +19,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from .errors import REASONS, CodecError
-from .messages import Ack, AgentState, Event, Message, MsgType, OperatorCommand, decode
+from .messages import Ack, AgentState, Event, Message, MsgType, OperatorCommand, Status, decode
 from .signing import KeyLike, as_signer
 
 
@@ -116,6 +116,7 @@ _TYPES: dict[type, int] = {
     OperatorCommand: MsgType.COMMAND,
     Ack: MsgType.ACK,
     Event: MsgType.EVENT,
+    Status: MsgType.STATUS,
 }
 
 

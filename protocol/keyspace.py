@@ -5,6 +5,7 @@
 ``vlswarm/<swarm>/cmd``             operator commands
 ``vlswarm/<swarm>/ack/<sysid>``     an agent's replies to commands
 ``vlswarm/<swarm>/event/<sysid>``   phase changes, warnings
+``vlswarm/<swarm>/status/<sysid>``  health for the operator (mode, armed, rejections), ~1 Hz
 """
 
 from __future__ import annotations
@@ -60,6 +61,16 @@ def ack_key(swarm: str, sysid: int) -> str:
 def event_key(swarm: str, sysid: int) -> str:
     """Key of one agent's events."""
     return f"{prefix(swarm)}/event/{_check_sysid(sysid)}"
+
+
+def status_key(swarm: str, sysid: int) -> str:
+    """Key of one agent's status (health for the operator)."""
+    return f"{prefix(swarm)}/status/{_check_sysid(sysid)}"
+
+
+def status_all(swarm: str) -> str:
+    """Selector of every agent's status."""
+    return f"{prefix(swarm)}/status/*"
 
 
 def state_all(swarm: str) -> str:

@@ -20,6 +20,9 @@ Ack             ver type sysid code result phase cmd_sender |            27    4
                 epoch:u16 agent_epoch:u16 seq:u32 cmd_seq:u32 time_ms:u64
 Event           ver type sysid code phase | epoch:u16 seq:u32            55    71
                 time_ms:u64 value:i32 text:32s (UTF-8, NUL padded)
+Status          ver type sysid phase | seq:u32 time_ms:u64 |             39    55
+                mode:u8 health:u8 airspeed:u16 cm/s slot:u16 dm |
+                peers:u8 telemetry_age:u16 ms | rejected:6*u16 | nacks:u16
 =============== ======================================================= ===== =========
 
 Units follow MAVLink's GLOBAL_POSITION_INT so the daemon copies them without conversion:
@@ -38,7 +41,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
-from enum import IntEnum
+from enum import IntEnum, IntFlag
 from typing import Final
 
 from .errors import CodecError
@@ -56,6 +59,7 @@ class MsgType(IntEnum):
     COMMAND = 2
     ACK = 3
     EVENT = 4
+    STATUS = 5
 
 
 class CommandCode(IntEnum):
@@ -91,17 +95,20 @@ _STATE = struct.Struct("<BBBBIQiiihhhHBH")
 _COMMAND = struct.Struct("<BBBBBHIQi")
 _ACK = struct.Struct("<BBBBBBBHHIIQ")
 _EVENT = struct.Struct(f"<BBBBBHIQi{TEXT_SIZE}s")
+_STATUS = struct.Struct("<BBBBIQBBHHBH6HH")
 
 STATE_SIZE: Final[int] = _STATE.size + TAG_SIZE
 COMMAND_SIZE: Final[int] = _COMMAND.size + TAG_SIZE
 ACK_SIZE: Final[int] = _ACK.size + TAG_SIZE
 EVENT_SIZE: Final[int] = _EVENT.size + TAG_SIZE
+STATUS_SIZE: Final[int] = _STATUS.size + TAG_SIZE
 
 _SIZES: Final[dict[int, int]] = {
     MsgType.STATE: STATE_SIZE,
     MsgType.COMMAND: COMMAND_SIZE,
     MsgType.ACK: ACK_SIZE,
     MsgType.EVENT: EVENT_SIZE,
+    MsgType.STATUS: STATUS_SIZE,
 }
 
 _I16 = (-32768, 32767)
@@ -318,7 +325,104 @@ class Event:
         )  # fmt: skip
 
 
-Message = AgentState | OperatorCommand | Ack | Event
+class Health(IntFlag):
+    """Bits of :attr:`Status.health`."""
+
+    ARMED = 1
+    TELEMETRY = 2  # the autopilot's telemetry is fresh (lost for 2 s: cleared)
+    POSITION = 4  # the autopilot reports a valid position
+    COMMANDING = 8  # the daemon is sending GUIDED setpoints
+    ALONE = 16  # every peer lost: flying as a team of one
+
+
+STATUS_UNKNOWN: Final[int] = 0xFFFF  # ``slot_dm`` or ``telemetry_age_ms`` not known
+MODE_UNKNOWN: Final[int] = 0xFF
+
+
+@dataclass(frozen=True, slots=True)
+class Status:
+    """An agent's health for the operator, about once a second (``.../status/<sysid>``).
+
+    What an operator's table needs and the 10 Hz state does not carry: the autopilot's mode
+    (ArduPlane custom_mode), armed and link health, airspeed, the distance to the agent's slot
+    in the current pattern, and what the agent's peer link refused (``rejected``, in the order
+    of :data:`protocol.errors.REASONS`), saturating at 65535.
+    """
+
+    sysid: int
+    seq: int
+    time_ms: int
+    phase: int
+    mode: int = MODE_UNKNOWN
+    health: int = 0
+    airspeed_cms: int = 0
+    slot_dm: int = STATUS_UNKNOWN
+    peers: int = 0
+    telemetry_age_ms: int = STATUS_UNKNOWN
+    rejected: tuple[int, int, int, int, int, int] = (0, 0, 0, 0, 0, 0)
+    nacks: int = 0
+
+    @property
+    def sender(self) -> int:
+        """The reporting agent's sysid."""
+        return self.sysid
+
+    @property
+    def airspeed(self) -> float:
+        """m/s."""
+        return self.airspeed_cms * 0.01
+
+    @property
+    def slot_distance(self) -> float | None:
+        """Distance to the slot, m (None: not known)."""
+        return None if self.slot_dm == STATUS_UNKNOWN else self.slot_dm * 0.1
+
+    @property
+    def telemetry_age(self) -> float | None:
+        """Age of the last autopilot telemetry, s (None: never heard)."""
+        return None if self.telemetry_age_ms == STATUS_UNKNOWN else self.telemetry_age_ms * 1e-3
+
+    def rejected_by_reason(self) -> dict[str, int]:
+        """``rejected`` keyed by reason."""
+        from .errors import REASONS
+
+        return dict(zip(REASONS, self.rejected, strict=True))
+
+    @classmethod
+    def from_si(
+        cls, *, sysid: int, seq: int, time_s: float, phase: int, mode: int | None, health: int,
+        airspeed: float, slot_distance: float | None, peers: int, telemetry_age: float | None,
+        rejected: dict[str, int], nacks: int = 0,
+    ) -> Status:
+        """Build from SI values, clamping each to its field (None: unknown)."""
+        from .errors import REASONS
+
+        u16 = (0, 0xFFFE)
+        return cls(
+            sysid=sysid, seq=seq, time_ms=round(time_s * 1000), phase=phase,
+            mode=MODE_UNKNOWN if mode is None else _clamp(mode, (0, 0xFE)),
+            health=int(health) & 0xFF,
+            airspeed_cms=_clamp(max(0.0, airspeed) * 100, u16),
+            slot_dm=STATUS_UNKNOWN if slot_distance is None else _clamp(slot_distance * 10, u16),
+            peers=_clamp(peers, (0, 255)),
+            telemetry_age_ms=STATUS_UNKNOWN if telemetry_age is None else _clamp(telemetry_age * 1000, u16),
+            rejected=tuple(_clamp(rejected.get(r, 0), (0, 0xFFFF)) for r in REASONS),  # type: ignore[arg-type]
+            nacks=_clamp(nacks, (0, 0xFFFF)),
+        )  # fmt: skip
+
+    def encode(self, key: KeyLike) -> bytes:
+        """``body || tag``; ValueError if a field is out of its range."""
+        _check_range("sysid", self.sysid, 1, 255)
+        _check_range("phase", self.phase, 0, MAX_PHASE)
+        return _seal(
+            _STATUS, "Status", key,
+            VERSION, MsgType.STATUS, self.sysid, self.phase, self.seq, self.time_ms,
+            self.mode, self.health, self.airspeed_cms, self.slot_dm, self.peers,
+            self.telemetry_age_ms, *self.rejected, self.nacks,
+        )  # fmt: skip
+
+
+Message = AgentState | OperatorCommand | Ack | Event | Status
 
 
 def encode(msg: Message, key: KeyLike) -> bytes:
@@ -329,7 +433,8 @@ def encode(msg: Message, key: KeyLike) -> bytes:
 def decode(data: bytes, key: KeyLike) -> Message:
     """Parse and authenticate one payload.
 
-    Returns an :class:`AgentState`, :class:`OperatorCommand`, :class:`Ack` or :class:`Event`;
+    Returns an :class:`AgentState`, :class:`OperatorCommand`, :class:`Ack`, :class:`Event` or
+    :class:`Status`;
     raises only :class:`CodecError` with reason ``decode`` (wrong version, type, size or a
     field out of range) or ``auth`` (the tag does not verify). The tag is checked before any
     field beyond the three-byte header is interpreted.
@@ -377,6 +482,12 @@ def decode(data: bytes, key: KeyLike) -> Message:
         _check(phase <= MAX_PHASE, f"phase {phase}")
         return Ack(sysid, CommandCode(code), AckResult(result), phase, cmd_sender, epoch,
                    agent_epoch, seq, cmd_seq, time_ms)  # fmt: skip
+    if mtype == MsgType.STATUS:
+        (_, _, sysid, phase, seq, time_ms, mode, health, airspeed, slot, peers, age, *rest) = _STATUS.unpack(body)
+        _check(sysid != 0, "sysid 0")
+        _check(phase <= MAX_PHASE, f"phase {phase}")
+        return Status(sysid, seq, time_ms, phase, mode, health, airspeed, slot, peers, age,
+                      tuple(rest[:6]), rest[6])  # fmt: skip
     # MsgType.EVENT (the size table admits no other type)
     _, _, sysid, code, phase, epoch, seq, time_ms, value, raw = _EVENT.unpack(body)
     _check(sysid != 0, "sysid 0")

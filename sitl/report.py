@@ -171,6 +171,7 @@ class FlightRecord:
         return {
             "n": self.n,
             "completed": bool(self.completed),
+            "geometry": geometry(self.mission, self.n),
             "sim_s": round(self.sim_s, 2),
             "wall_s": round(self.wall_s, 2),
             "transitions": tr,
@@ -206,6 +207,23 @@ class FlightRecord:
             w.writerow(TICK_COLUMNS)
             w.writerows(self.ticks)
         return rep
+
+
+def geometry(mission: Mission, n: int) -> dict[str, Any]:
+    """What a plot of the flight needs of the mission, in the mission's ENU frame (m)."""
+    m = mission
+    return {
+        "origin": [m.origin.lat, m.origin.lon, m.origin.alt],
+        "beacon": list(m.waiting.center.as_tuple()),
+        "R0": m.waiting.R0,
+        "omega0": m.waiting.omega0,
+        "wp0": list(m.waiting.wp0.as_tuple()),
+        "waypoints": [list(p.as_tuple()) for p in m.route.waypoints],
+        "d0": m.formation.d0,
+        "r0": m.formation_radius(n),
+        "safety_m": m.safety.min_separation,
+        "sysids": list(m.team.sysids),
+    }
 
 
 def _json_default(x: Any) -> Any:

@@ -18,10 +18,11 @@ from protocol import (
     EventCode,
     OperatorCommand,
     Signer,
+    Status,
     decode,
     encode,
 )
-from protocol.messages import ACK_SIZE, COMMAND_SIZE, EVENT_SIZE
+from protocol.messages import ACK_SIZE, COMMAND_SIZE, EVENT_SIZE, STATUS_SIZE
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -40,7 +41,11 @@ EVENT = Event(
     sysid=3, code=EventCode.PHASE_CHANGE, phase=3, epoch=7, seq=125, time_ms=1_700_000_000_300,
     value=-4, text="phase 2 -> 3 (d<30 m) ✓",
 )  # fmt: skip
-ALL = [STATE, COMMAND, ACK, EVENT]
+STATUS = Status(
+    sysid=3, seq=126, time_ms=1_700_000_000_400, phase=1, mode=15, health=0b1011, airspeed_cms=1530,
+    slot_dm=42, peers=2, telemetry_age_ms=110, rejected=(1, 2, 3, 4, 5, 6), nacks=7,
+)  # fmt: skip
+ALL = [STATE, COMMAND, ACK, EVENT, STATUS]
 
 
 @pytest.mark.parametrize("msg", ALL, ids=lambda m: type(m).__name__)
@@ -56,6 +61,7 @@ def test_sizes() -> None:
     assert len(COMMAND.encode(KEY)) == COMMAND_SIZE
     assert len(ACK.encode(KEY)) == ACK_SIZE
     assert len(EVENT.encode(KEY)) == EVENT_SIZE
+    assert len(STATUS.encode(KEY)) == STATUS_SIZE <= 64
     assert TAG_SIZE == 16
 
 
@@ -173,7 +179,7 @@ def test_fuzz_mutated_messages(good: bytes, flips: list[tuple[int, int]], resize
     assert ei.value.reason in ("decode", "auth")
 
 
-_BODY_SIZES = {1: STATE_SIZE, 2: COMMAND_SIZE, 3: ACK_SIZE, 4: EVENT_SIZE}
+_BODY_SIZES = {1: STATE_SIZE, 2: COMMAND_SIZE, 3: ACK_SIZE, 4: EVENT_SIZE, 5: STATUS_SIZE}
 
 
 @settings(max_examples=400, deadline=None)
@@ -188,3 +194,14 @@ def test_fuzz_signed_garbage(mtype: int, data: st.DataObject) -> None:
         assert e.reason == "decode"  # the tag is right, so only field validation can fail
     else:
         assert decode(msg.encode(KEY), KEY) == msg  # whatever decodes, re-encodes identically
+
+
+def test_status_from_si_clamps_and_keeps_unknowns() -> None:
+    s = Status.from_si(
+        sysid=2, seq=1, time_s=1.7e9, phase=4, mode=None, health=0, airspeed=-3.0, slot_distance=None,
+        peers=999, telemetry_age=120.0, rejected={"auth": 70_000, "replay": 3},
+    )
+    assert s.mode == 0xFF and s.slot_distance is None and s.airspeed == 0.0
+    assert s.peers == 255 and s.telemetry_age == pytest.approx(65.534)
+    assert s.rejected_by_reason()["auth"] == 0xFFFF and s.rejected_by_reason()["replay"] == 3
+    assert decode(s.encode(KEY), KEY) == s
