@@ -88,10 +88,13 @@ class TakeoffSequencer:
     sysid: int
     retry_s: float = 1.5
     climb_fraction: float = 0.7
+    min_climb: float = 20.0  # m: below this the climb is not over, whatever the autopilot's TKOFF_ALT
+    level_s: float = 3.0  # s of level flight above min_climb: the autopilot's TKOFF_ALT is reached
     wp0_radius: float = 20.0
     state: str = "wait_position"
     _last_try: float = -math.inf
     _repositioned: bool = False  # DO_REPOSITION to WP0 sent at least once
+    _level_since: float | None = None
 
     def step(self, now: float, own: OwnState) -> tuple[list[MavCommand], bool]:
         """Commands to send now, and whether Phase 0 is over (the aircraft is at WP0)."""
@@ -113,9 +116,15 @@ class TakeoffSequencer:
                     out.append(set_mode(MODE_TAKEOFF))
                 else:
                     out.append(MavCommand(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)))
-        if self.state == "climb" and own.pos[2] >= self.climb_fraction * layer:
-            self.state = "goto_wp0"
-            retry = True
+        if self.state == "climb":
+            # TAKEOFF climbs to the autopilot's TKOFF_ALT, which may sit below our layer: once
+            # it levels off there, go on (DO_REPOSITION then takes the aircraft to its layer).
+            level = own.pos[2] >= self.min_climb and abs(own.vel[2]) < 0.5
+            self._level_since = (self._level_since if self._level_since is not None else now) if level else None
+            levelled = self._level_since is not None and now - self._level_since >= self.level_s
+            if own.pos[2] >= self.climb_fraction * layer or levelled:
+                self.state = "goto_wp0"
+                retry = True
         if self.state == "goto_wp0":
             wp0 = m.waiting.wp0
             if own.mode == MODE_GUIDED and self._repositioned:

@@ -104,3 +104,24 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         return zenoh.open(conf)
     except Exception as e:
         raise LinkError(f"cannot open zenoh session: {e}") from e
+
+
+def loopback_config_text(
+    listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str = "peer", lease_ms: int = DEFAULT_LEASE_MS
+) -> str:
+    """A Zenoh JSON5 config with the loopback defaults and these endpoints, for ``--zenoh-config``.
+
+    What the demo writes for each daemon and for operators who join it (``zenoh.json5``):
+    multicast scouting off, fast connection retries, a short lease, explicit endpoints.
+    """
+    conf = {
+        "mode": mode,
+        "listen": {"endpoints": list(listen)},
+        "connect": {
+            "endpoints": list(connect),
+            "retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5},
+        },
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": int(lease_ms)}}},
+    }
+    return json.dumps(conf, indent=2) + "\n"

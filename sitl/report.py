@@ -18,11 +18,7 @@ import numpy as np
 import pymap3d
 
 from onboard.mission import Mission
-
-TICK_COLUMNS = (
-    "t", "sysid", "phase", "epoch", "flags", "x", "y", "z", "vx", "vy", "vl_x", "vl_y", "r", "r0",
-    "potential", "potential_min", "acc_x", "acc_y", "cmd_airspeed", "cmd_course", "cmd_alt", "N", "M",
-)
+from onboard.ticklog import TICK_COLUMNS, tick_row
 
 
 def neighbour_errors(P: np.ndarray, d0: float) -> np.ndarray:
@@ -83,16 +79,7 @@ class FlightRecord:
             hist.append([d.phase, round(now, 2)])
         for e in d.events:
             self.event(now, sysid, e)
-        c = tick.command
-        k = d.setting.members.index(sysid) if sysid in d.setting.members else 0
-        r = float(np.hypot(*(d.team_pos[k] - d.vl.pos))) if len(d.team_pos) else math.nan
-        self.ticks.append((
-            round(now, 2), sysid, d.phase, d.epoch, d.flags, own.pos[0], own.pos[1], own.pos[2],
-            own.vel[0], own.vel[1], float(d.vl.pos[0]), float(d.vl.pos[1]), r, d.setting.r0,
-            d.potential, d.potential_min, float(tick.acc[0]), float(tick.acc[1]),
-            c.airspeed if c else math.nan, c.course_deg if c else math.nan, c.altitude if c else math.nan,
-            d.setting.N, d.setting.M,
-        ))
+        self.ticks.append(tick_row(now, sysid, own, tick))
 
     def event(self, now: float, sysid: int, text: str) -> None:
         self.events.append({"t": round(now, 2), "sysid": sysid, "text": text})

@@ -1,0 +1,32 @@
+"""One row per agent tick: the record the flight reports are drawn from.
+
+The daemon writes these rows to its tick log and the lockstep simulator keeps them in its
+flight record, so a report reads the same columns whichever produced the flight.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+TICK_COLUMNS: tuple[str, ...] = (
+    "t", "sysid", "phase", "epoch", "flags", "x", "y", "z", "vx", "vy", "vl_x", "vl_y", "r", "r0",
+    "potential", "potential_min", "acc_x", "acc_y", "cmd_airspeed", "cmd_course", "cmd_alt", "N", "M",
+)
+
+
+def tick_row(now: float, sysid: int, own: Any, tick: Any) -> tuple:
+    """The row of ``TICK_COLUMNS`` for one ``core.Tick`` of agent ``sysid`` with state ``own``."""
+    d = tick.decision
+    c = tick.command
+    k = d.setting.members.index(sysid) if sysid in d.setting.members else 0
+    r = float(np.hypot(*(d.team_pos[k] - d.vl.pos))) if len(d.team_pos) else math.nan
+    return (
+        round(now, 2), sysid, int(d.phase), d.epoch, int(d.flags), own.pos[0], own.pos[1], own.pos[2],
+        own.vel[0], own.vel[1], float(d.vl.pos[0]), float(d.vl.pos[1]), r, d.setting.r0,
+        d.potential, d.potential_min, float(tick.acc[0]), float(tick.acc[1]),
+        c.airspeed if c else math.nan, c.course_deg if c else math.nan, c.altitude if c else math.nan,
+        d.setting.N, d.setting.M,
+    )
