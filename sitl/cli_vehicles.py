@@ -93,6 +93,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spacing", type=_nonneg, default=30.0, metavar="M",
                    help="distance between vehicles on the ground, m (default 30)")
     p.add_argument("--truth", metavar="FILE", help="write the 10 Hz ground truth CSV on exit")
+    p.add_argument("--unix-epoch", type=_nonneg, default=None, metavar="T",
+                   help="UNIX time the simulated clock starts at (default: now); SYSTEM_TIME = T + simulated s")
     p.add_argument("--loss", type=_wrap(parse_loss), action="append", default=[],
                    metavar="SYSID:P", help="drop each MAVLink packet of SYSID with probability P")
     p.add_argument("--cut", type=_wrap(parse_at), action="append", default=[],
@@ -127,7 +129,8 @@ def main(args: argparse.Namespace) -> int:
     truth = TruthRecorder() if args.truth else None
     swarm = Swarm(args.n, base_port=args.base_port, speedup=args.speedup, home=args.home,
                   wind=args.wind, gps_sigma=args.gps_noise, seed=args.seed,
-                  spacing_m=args.spacing, faults=faults, truth=truth, settle_s=args.settle)
+                  spacing_m=args.spacing, faults=faults, truth=truth, settle_s=args.settle,
+                  unix_epoch=args.unix_epoch)
     try:
         code = asyncio.run(_serve(swarm, args.duration))
     except OSError as e:

@@ -19,6 +19,7 @@ import pymap3d
 
 from onboard.mission import Mission
 from onboard.ticklog import TICK_COLUMNS, tick_row
+from protocol.errors import REASONS
 
 
 def neighbour_errors(P: np.ndarray, d0: float) -> np.ndarray:
@@ -96,16 +97,23 @@ class FlightRecord:
         """Times (T,) and true positions (T, n, 4): east, north, up, alive."""
         return np.array(self.t_truth), np.stack(self.truth_rows) if self.truth_rows else np.zeros((0, self.n, 4))
 
-    def transitions(self) -> dict[str, float]:
-        """When the team entered each phase: the first tick at which every live agent was in it."""
+    def transitions(self, live_s: float = 0.5) -> dict[str, float]:
+        """When the team entered each phase: the first tick at which every live agent was in it.
+
+        An agent is live while it ticks (last tick within ``live_s``): the daemons' ticks are not
+        aligned in time as the simulator's are, and a lost member must not hold the team back.
+        """
         out: dict[str, float] = {}
-        by_t: dict[float, dict[int, int]] = {}
-        for row in self.ticks:
-            by_t.setdefault(row[0], {})[row[1]] = row[2]
+        rows = sorted(self.ticks, key=lambda r: (r[0], r[1]))
         for p in (1, 2, 3, 4):
-            for t in sorted(by_t):
-                ph = by_t[t]
-                if ph and all(v >= p for v in ph.values()):
+            last: dict[int, tuple[float, int]] = {}  # sysid -> (t, phase)
+            for i, row in enumerate(rows):
+                t = row[0]
+                last[row[1]] = (t, row[2])
+                if i + 1 < len(rows) and rows[i + 1][0] == t:
+                    continue  # judge after every agent's tick at this instant
+                live = [ph for (tl, ph) in last.values() if t - tl <= live_s]
+                if live and all(ph >= p for ph in live):
                     out[str(p)] = t
                     break
         return out
@@ -194,6 +202,64 @@ class FlightRecord:
             w.writerow(TICK_COLUMNS)
             w.writerows(self.ticks)
         return rep
+
+
+def record_from_logs(mission: Mission, truth_csv: Path, log_dir: Path, epoch: float) -> FlightRecord:
+    """A flight record from real processes: the stub's truth.csv and the daemons' logs.
+
+    ``epoch`` is the UNIX time the stub's simulated clock started at: the daemons stamp their
+    ticks and events with the autopilot's UNIX time, the truth is in simulated seconds.
+    """
+    sysids = mission.team.sysids
+    rec = FlightRecord(mission, len(sysids))
+    idx = {s: i for i, s in enumerate(sysids)}
+    with truth_csv.open() as f:
+        rows = [r for r in csv.DictReader(f) if int(r["sysid"]) in idx]
+    if rows:
+        t = np.array([float(r["t"]) for r in rows])
+        k = np.array([idx[int(r["sysid"])] for r in rows])
+        o = mission.origin
+        e, n, u = pymap3d.geodetic2enu(np.array([float(r["lat"]) for r in rows]),
+                                       np.array([float(r["lon"]) for r in rows]),
+                                       np.array([float(r["alt_m"]) for r in rows]), o.lat, o.lon, o.alt)
+        times, inv = np.unique(np.round(t, 2), return_inverse=True)
+        P = np.zeros((len(times), len(sysids), 4))
+        P[inv, k] = np.stack([e, n, u, np.ones_like(e)], axis=1)
+        rec.t_truth = list(times)
+        rec.truth_rows = list(P)
+    ints = {"sysid", "phase", "epoch", "flags", "N", "M"}
+    for path in sorted(log_dir.glob("ticks-*.csv")):
+        with path.open() as f:
+            for r in csv.DictReader(f):
+                try:
+                    row = tuple(
+                        round(float(r[c]) - epoch, 2) if c == "t" else int(r[c]) if c in ints else float(r[c])
+                        for c in TICK_COLUMNS
+                    )
+                except (TypeError, ValueError):
+                    continue  # a line torn by a killed process
+                rec.ticks.append(row)
+    rec.ticks.sort(key=lambda r: (r[0], r[1]))
+    for row in rec.ticks:
+        hist = rec.phases.setdefault(row[1], [])
+        if not hist or hist[-1][0] != row[2]:
+            hist.append([row[2], row[0]])
+    for path in sorted(log_dir.glob("events-*.jsonl")):
+        for line in path.read_text().splitlines():
+            try:
+                ev = json.loads(line)
+                rec.event(float(ev["t"]) - epoch, int(ev["sysid"]), str(ev["text"]))
+            except (ValueError, KeyError, TypeError):
+                continue
+    rec.events.sort(key=lambda e: e["t"])
+    rec.rejected = dict.fromkeys(REASONS, 0)
+    for path in sorted(log_dir.glob("daemon-*.json")):
+        summary = json.loads(path.read_text())
+        for reason, count in summary.get("rejected", {}).items():
+            rec.rejected[reason] = rec.rejected.get(reason, 0) + int(count)
+        rec.counters["commands_sent"] += int(summary.get("commands_sent", 0))
+        rec.counters["ticks"] += int(summary.get("ticks", 0))
+    return rec
 
 
 def geometry(mission: Mission, n: int) -> dict[str, Any]:
