@@ -1,0 +1,307 @@
+"""What the ground station knows of a swarm: each agent's last state and status, membership.
+
+:class:`SwarmView` subscribes, on an open Zenoh session, to one swarm's ``state/*``,
+``status/*``, ``event/*`` and liveliness ``alive/*``. Everything but the tokens is signed:
+a payload is authenticated first and checked for freshness on the swarm's clock
+(:class:`protocol.swarmclock.SwarmClock`), and whatever fails is counted under its reason
+(:meth:`SwarmView.rejected`) and otherwise ignored -- in particular it never creates an agent.
+
+The clock follows the agents' states, so what may move it is restricted: only authenticated
+states, on their own key, strictly newer than the last one observed from the same sender. A
+forgery (no valid tag) never reaches it; a replay (not newer) never does either. States are
+observed *before* the freshness check: at start-up the clock falls back to the GCS's UNIX time,
+and a SITL running 10x has long left that behind -- every state would be "from the future"
+and the clock could never learn.
+
+Liveliness tokens carry no tag: they only say who claims to be there. A member with a token
+but no authenticated state shows up as "no state heard", which is what ``go`` must refuse.
+
+Thread-safety: Zenoh runs the callbacks on its own threads; every access goes through one
+re-entrant :class:`threading.Condition`, which :meth:`SwarmView.wait_for` waits on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+from protocol import keyspace
+from protocol.errors import REASONS, CodecError, KeyspaceError
+from protocol.freshness import FreshnessConfig, Receiver
+from protocol.messages import AgentState, Event, Message, Status, decode
+from protocol.signing import KeyLike, as_signer
+from protocol.swarmclock import SwarmClock
+
+log = logging.getLogger("vlswarm.gcs")
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """``live_s`` (wall s): a member without a token is live while a state arrived this recently.
+    ``forget_s`` (wall s): a silent agent without token is dropped from :meth:`SwarmView.agents`
+    after this (before that it shows as lost). ``events_kept``: the last events remembered."""
+
+    live_s: float = 2.0
+    forget_s: float = 120.0
+    events_kept: int = 100
+    freshness: FreshnessConfig | None = None
+
+
+@dataclass(frozen=True)
+class AgentView:
+    """One agent as last heard. ``*_rx`` are wall (monotonic) times of reception."""
+
+    sysid: int
+    state: AgentState | None
+    status: Status | None
+    state_rx: float | None
+    status_rx: float | None
+    alive: bool
+    heard_s: float | None = None  # wall seconds since its last state, when the snapshot was taken
+    fresh: bool = False  # its last state arrived within ViewConfig.live_s
+
+
+class SwarmView:
+    """Live picture of one swarm over an open Zenoh session. A context manager.
+
+    ``clock``: the swarm clock to feed and to judge freshness with (a new one if None); pass
+    it on to a :class:`protocol.commander.Commander` so commands are stamped in swarm time.
+    ``wall``: the monotonic clock for reception times.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        swarm: str,
+        key: KeyLike,
+        *,
+        clock: SwarmClock | None = None,
+        config: ViewConfig | None = None,
+        wall: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.swarm = keyspace.check_swarm(swarm)
+        self.config = config or ViewConfig()
+        self.clock = clock or SwarmClock(wall)
+        self._session = session
+        self._signer = as_signer(key)
+        self._wall = wall
+        self._rx = Receiver(self._signer, freshness=self.config.freshness)
+        self._cond = threading.Condition()  # re-entrant: predicates may call our methods
+        self._states: dict[int, tuple[AgentState, float]] = {}
+        self._statuses: dict[int, tuple[Status, float]] = {}
+        self._alive: set[int] = set()
+        self._clock_marks: dict[int, tuple[int, int]] = {}  # per sender: newest (time_ms, seq) observed
+        self._events: deque[Event] = deque(maxlen=self.config.events_kept)
+        self._callback_errors = 0
+        self._unjudged = 0
+        self._entities: list[Any] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> SwarmView:
+        s = self._session
+        try:
+            self._entities = [
+                s.declare_subscriber(keyspace.state_all(self.swarm), self._on_state),
+                s.declare_subscriber(keyspace.status_all(self.swarm), self._on_status),
+                s.declare_subscriber(keyspace.event_all(self.swarm), self._on_event),
+                s.liveliness().declare_subscriber(keyspace.alive_all(self.swarm), self._on_alive, history=True),
+            ]
+        except Exception:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        for ent in reversed(self._entities):
+            with contextlib.suppress(Exception):  # the session may already be closed
+                ent.undeclare()
+        self._entities = []
+
+    # ------------------------------------------------------------------ queries
+    def members(self) -> frozenset[int]:
+        """Sysids with a liveliness token, or whose last state arrived within ``live_s``."""
+        with self._cond:
+            now = self._wall()
+            fresh = {k for k, (_, rx) in self._states.items() if now - rx <= self.config.live_s}
+            return frozenset(self._alive | fresh)
+
+    def agents(self) -> dict[int, AgentView]:
+        """Every agent known and not forgotten (live or lost), by sysid."""
+        with self._cond:
+            now = self._wall()
+            out: dict[int, AgentView] = {}
+            for k in sorted(set(self._states) | set(self._statuses) | self._alive):
+                st = self._states.get(k)
+                stat = self._statuses.get(k)
+                last = max((x[1] for x in (st, stat) if x is not None), default=None)
+                if k not in self._alive and last is not None and now - last > self.config.forget_s:
+                    continue
+                heard = None if st is None else now - st[1]
+                out[k] = AgentView(
+                    k, st[0] if st else None, stat[0] if stat else None,
+                    st[1] if st else None, stat[1] if stat else None, k in self._alive,
+                    heard, heard is not None and heard <= self.config.live_s,
+                )  # fmt: skip
+            return out
+
+    def agent(self, sysid: int) -> AgentView | None:
+        """One agent (None if unknown)."""
+        return self.agents().get(sysid)
+
+    def link_age(self, sysid: int) -> float | None:
+        """Seconds since the timestamp of its last state, in swarm time (None: no state)."""
+        with self._cond:
+            st = self._states.get(sysid)
+            return None if st is None else self.clock.now() - st[0].time_s
+
+    def max_epoch(self) -> int:
+        """The highest command epoch carried by any agent's last state."""
+        with self._cond:
+            return max((st.epoch for st, _ in self._states.values()), default=0)
+
+    def events(self) -> list[Event]:
+        """The last events heard, oldest first."""
+        with self._cond:
+            return list(self._events)
+
+    def rejected(self) -> dict[str, int]:
+        """What this view refused, per reason of :data:`protocol.errors.REASONS`."""
+        with self._cond:
+            return self._rx.rejected()
+
+    @property
+    def unjudged(self) -> int:
+        """Authenticated statuses/events skipped because the clock was not fitted yet."""
+        with self._cond:
+            return self._unjudged
+
+    @property
+    def callback_errors(self) -> int:
+        """Bugs caught in callbacks (should stay 0)."""
+        with self._cond:
+            return self._callback_errors
+
+    def wait_for(self, predicate: Callable[[SwarmView], bool], timeout: float) -> bool:
+        """Wait until ``predicate(view)`` holds (re-checked on every message), or ``timeout`` s.
+
+        Returns the predicate's last value. The predicate runs under the view's lock, and may
+        call the view's methods.
+        """
+        with self._cond:
+            return bool(self._cond.wait_for(lambda: predicate(self), timeout=max(0.0, timeout)))
+
+    def notify(self) -> None:
+        """Wake :meth:`wait_for` (e.g. when the predicate depends on something else)."""
+        with self._cond:
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_state(self, sample: Any) -> None:
+        self._guard(self._handle, sample, AgentState)
+
+    def _on_status(self, sample: Any) -> None:
+        self._guard(self._handle, sample, Status)
+
+    def _on_event(self, sample: Any) -> None:
+        self._guard(self._handle, sample, Event)
+
+    def _handle(self, sample: Any, kind: type) -> None:
+        key = str(sample.key_expr)
+        rx_wall = self._wall()
+        try:
+            data = sample.payload.to_bytes()
+        except Exception:
+            data = None
+        with self._cond:
+            msg = self._authenticate(data, key, kind)
+            if msg is None:
+                return
+            if isinstance(msg, AgentState):
+                self._observe_clock(msg)
+            elif not self.clock.synced:
+                # The swarm's rate is not known yet (the first states only give its time, and a
+                # SITL may run 10x): a status cannot be judged. Not the sender's fault, and another
+                # comes within a second: skip it, do not count it as a rejection.
+                self._unjudged += 1
+                return
+            try:
+                msg = self._rx.accept(data, round(self.clock.now() * 1000))  # type: ignore[arg-type]
+            except CodecError:
+                return  # counted by the receiver (stale, future, replay)
+            if isinstance(msg, AgentState):
+                self._states[msg.sysid] = (msg, rx_wall)
+            elif isinstance(msg, Status):
+                self._statuses[msg.sysid] = (msg, rx_wall)
+            else:
+                self._events.append(msg)  # type: ignore[arg-type]
+            self._cond.notify_all()
+
+    def _authenticate(self, data: bytes | None, key: str, kind: type) -> Message | None:
+        """Decode and check the tag and the key it came on; count and return None if it fails."""
+        try:
+            if data is None:
+                raise CodecError("decode", f"unreadable payload on {key}")
+            msg = decode(data, self._signer)
+            if not isinstance(msg, kind) or _key_sysid(key) != msg.sender:
+                # Authenticated but misplaced: a confused or hostile key holder.
+                raise CodecError("decode", f"{type(msg).__name__} from {msg.sender} on {key}")
+        except CodecError as e:
+            self._rx.count(e.reason)
+            log.debug("dropped %s on %s: %s", e.reason, key, e.detail)
+            return None
+        return msg
+
+    def _observe_clock(self, st: AgentState) -> None:
+        mark = (st.time_ms, st.seq)
+        last = self._clock_marks.get(st.sysid)
+        if last is None or mark > last:  # a replay is never newer: it cannot move the clock
+            self._clock_marks[st.sysid] = mark
+            self.clock.observe(st.time_s)
+
+    def _on_alive(self, sample: Any) -> None:
+        self._guard(self._handle_alive, sample)
+
+    def _handle_alive(self, sample: Any) -> None:
+        import zenoh
+
+        try:
+            sysid = keyspace.sysid_of(str(sample.key_expr))
+        except KeyspaceError:
+            return
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._alive.discard(sysid)
+            else:
+                self._alive.add(sysid)
+            self._cond.notify_all()
+
+    def _guard(self, handler: Callable[..., None], *args: Any) -> None:
+        # A bug here must not kill Zenoh's callback thread, nor go unnoticed.
+        try:
+            handler(*args)
+        except Exception:
+            with self._cond:
+                self._callback_errors += 1
+            log.exception("gcs view callback failed")
+
+
+def _key_sysid(key: str) -> int:
+    try:
+        return keyspace.sysid_of(key)
+    except KeyspaceError:
+        return -1
+
+
+__all__ = ["REASONS", "AgentView", "SwarmView", "ViewConfig"]
