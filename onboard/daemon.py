@@ -141,6 +141,7 @@ class Daemon:
         self._tick_file: Any = None
         self._tick_writer: Any = None
         self._event_file: Any = None
+        self._param_echo: dict[str, float] | None = None
 
     # ------------------------------------------------------------------ start-up
     def _start(self) -> None:
@@ -169,6 +170,13 @@ class Daemon:
             return self.fusion.ready
 
         self._wait(ready, deadline, "no position and SYSTEM_TIME from the autopilot")
+        if not self.fusion.flying():
+            # TKOFF_ALT is above home, which only a valid position tells (ArduPlane reports 0 before).
+            self._wait(self.fusion.position_valid, deadline, "no valid position (GPS fix and EKF origin)")
+            p = self.fusion.position
+            assert p is not None and self.fusion.alt_rel is not None
+            home_amsl = p.alt - self.fusion.alt_rel  # TKOFF_ALT is above home; layers are above the origin
+            self._set_takeoff_altitude(m.origin.alt + m.altitude_of(sysid) - home_amsl, deadline)
         self.core = AgentCore(m, sysid)
         self.peers = PeerLink(
             PeerLinkConfig(swarm=m.team.name, sysid=sysid, team=team_of(m.team.sysids), zenoh=cfg.zenoh,
@@ -184,6 +192,28 @@ class Daemon:
             self._event_file = (cfg.log_dir / f"events-{sysid}.jsonl").open("w")
         self._event(EventCode.INFO, f"vl-onboard up, sysid {sysid}")
 
+    def _set_takeoff_altitude(self, layer: float, deadline: float) -> None:
+        """TKOFF_ALT = our layer: each aircraft climbs to its own altitude before it heads for WP0.
+
+        With one TKOFF_ALT for the whole team the aircraft would converge on WP0's circle while
+        still climbing through each other's layers.
+        """
+        seen: dict[str, float] = {}
+
+        def echoed() -> bool:
+            if time.monotonic() - asked[0] > 1.0:
+                self.link.set_param(self.sysid, "TKOFF_ALT", layer)
+                asked[0] = time.monotonic()
+            return abs(seen.get("TKOFF_ALT", math.nan) - layer) < 0.01
+
+        asked = [-math.inf]
+        self._param_echo = seen
+        try:
+            self._wait(echoed, min(deadline, time.monotonic() + 10.0), f"TKOFF_ALT = {layer:.0f} not confirmed")
+        finally:
+            self._param_echo = None
+        log.info("sysid %d: TKOFF_ALT = %.0f m above home (its layer)", self.sysid, layer)
+
     def _wait(self, cond: Any, deadline: float, what: str) -> None:
         while not cond():
             if self.stop.is_set():
@@ -192,6 +222,8 @@ class Daemon:
                 raise DaemonError(f"{what} on {self.link.url} within {self.cfg.connect_timeout:.0f} s")
             msg = self.link.recv(0.2)
             if msg is not None:
+                if msg.get_type() == "PARAM_VALUE" and self._param_echo is not None:
+                    self._param_echo[msg.param_id] = float(msg.param_value)
                 self.fusion.feed(msg, time.monotonic())
                 if self.fusion.position is not None and self.fusion.unix_minus_boot is not None:
                     self.clock.observe(time.monotonic(), self.fusion.time())

@@ -149,6 +149,14 @@ class MavlinkLink:
             mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavutil.mavlink.MAV_STATE_ACTIVE,
         )
 
+    def set_param(self, target: int, name: str, value: float) -> bool:
+        """PARAM_SET (REAL32); the autopilot answers with PARAM_VALUE, which the caller waits for."""
+        assert self.conn is not None
+        return self._guard(
+            self.conn.mav.param_set_send, target, COMP_AUTOPILOT, name.encode(), float(value),
+            mavutil.mavlink.MAV_PARAM_TYPE_REAL32,
+        )
+
     def request_streams(self, target: int, streams: dict[str, float] = STREAMS) -> None:
         """SET_MESSAGE_INTERVAL for every stream the loop needs."""
         assert self.conn is not None
