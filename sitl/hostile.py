@@ -30,7 +30,8 @@ class HostilePeer:
         self.period = period
         self.replay_delay = replay_delay
         self.sent: dict[str, int] = {"garbage": 0, "forged_state": 0, "replayed": 0, "forged_go": 0}
-        self._captured: deque[tuple[float, str, bytes]] = deque(maxlen=200)
+        self._captured: deque[tuple[float, str, bytes]] = deque(maxlen=2000)
+        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="hostile", daemon=True)
         self._wrong_key = os.urandom(32)
@@ -39,10 +40,13 @@ class HostilePeer:
         self._i = 0
 
     def __enter__(self) -> HostilePeer:
+        import zenoh
+
         s = self.session
+        remote = zenoh.Locality.REMOTE  # genuine traffic only, not our own forgeries
         self._entities = [
-            s.declare_subscriber(keyspace.state_all(self.swarm), self._capture),
-            s.declare_subscriber(keyspace.cmd_key(self.swarm), self._capture),
+            s.declare_subscriber(keyspace.state_all(self.swarm), self._capture, allowed_origin=remote),
+            s.declare_subscriber(keyspace.cmd_key(self.swarm), self._capture, allowed_origin=remote),
         ]
         self._thread.start()
         return self
@@ -55,7 +59,7 @@ class HostilePeer:
                 e.undeclare()
 
     def _capture(self, sample: Any) -> None:
-        with contextlib.suppress(Exception):  # never let a callback raise on Zenoh's thread
+        with contextlib.suppress(Exception), self._lock:  # never let a callback raise on Zenoh's thread
             self._captured.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
 
     def _newest_time_ms(self) -> int:
@@ -63,7 +67,9 @@ class HostilePeer:
 
         Forged messages carry a plausible, current timestamp: only the tag can give them away.
         """
-        for _, key, data in reversed(self._captured):
+        with self._lock:
+            captured = list(self._captured)
+        for _, key, data in reversed(captured):
             if "/state/" in key and len(data) >= 16:
                 return struct.unpack_from("<Q", data, 8)[0]  # after ver, type, sysid, phase, seq
         return round(time.time() * 1000)
@@ -83,7 +89,8 @@ class HostilePeer:
                 put(keyspace.state_key(self.swarm, k), forged.encode(self._wrong_key))
                 self.sent["forged_state"] += 1
                 now = time.monotonic()
-                old = [(key, d) for (tc, key, d) in self._captured if now - tc >= self.replay_delay]
+                with self._lock:
+                    old = [(key, d) for (tc, key, d) in self._captured if now - tc >= self.replay_delay]
                 if old:
                     key, data = old[self._i % len(old)]
                     put(key, data)
