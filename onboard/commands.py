@@ -6,6 +6,14 @@ the conversion is made about the *measured* velocity, over the autopilot's respo
 the along-track part changes the airspeed by a_t·tau_speed, and the course is that of the
 velocity asked for tau_course ahead (a turn rate of a_n/V for small accelerations, a turn at the
 bank limit when the law asks to reverse). Every command is clipped to the envelope.
+
+In wind the aircraft flies its *air* velocity u = v - w, and a constant wind leaves du/dt equal
+to the law's ground-frame acceleration. So when the heading is known the conversion is made
+about u: the airspeed changes at the acceleration's component along the heading, and the
+autopilot is given the heading of u + acc·tau_course (GUIDED_CHANGE_HEADING type 1). Asking
+for a course over ground instead would leave the turn to the autopilot's course loop, whose
+course rate per degree of error scales with airspeed/groundspeed: 0.7 downwind and 1.3 upwind
+in 5 m/s at 16 m/s, which drifted the circles by 10 m. In calm air both are the same command.
 """
 
 from __future__ import annotations
@@ -23,9 +31,10 @@ class GuidedCommand:
     """What ArduPlane GUIDED takes: MAV_CMD_GUIDED_CHANGE_SPEED / _HEADING / _ALTITUDE."""
 
     airspeed: float  # m/s
-    course_deg: float  # course over ground, compass degrees in [0, 360)
+    course_deg: float  # course over ground, compass degrees in [0, 360) (the heading if `heading`)
     lateral_accel: float  # m/s², the turn's limit (sets the bank)
     altitude: float  # m above the mission origin
+    heading: bool = False  # course_deg is the airframe's heading (GUIDED_CHANGE_HEADING p1 = 1)
 
 
 def compass_deg(vx_east: float, vy_north: float) -> float:
@@ -41,15 +50,22 @@ def _deg360(a: float) -> float:
 
 def acceleration_to_command(
     acc: ArrayLike, vel: ArrayLike, airspeed: float, altitude: float,
-    envelope: Envelope, link: AutopilotLink,
+    envelope: Envelope, link: AutopilotLink, heading: float | None = None,
 ) -> GuidedCommand:
     """Convert the horizontal acceleration ``acc`` (ENU m/s²) into a GUIDED command.
 
-    ``vel`` is the measured ground velocity (ENU m/s), ``airspeed`` the measured airspeed.
+    ``vel`` is the measured ground velocity (ENU m/s), ``airspeed`` the measured airspeed,
+    ``heading`` the airframe's true heading (rad clockwise from north) when known: then the
+    conversion is about the air velocity and the command is a heading (see the module).
     """
     vx, vy = float(vel[0]), float(vel[1])
     V = math.hypot(vx, vy)
     ax, ay = float(acc[0]), float(acc[1])
+    as_heading = heading is not None and airspeed >= 1.0
+    if as_heading:
+        # The air velocity; its horizontal part (the climb is not the wind's).
+        Va = math.sqrt(max(airspeed * airspeed - float(vel[2]) ** 2, 1.0)) if len(vel) > 2 else airspeed
+        vx, vy, V = Va * math.sin(heading), Va * math.cos(heading), Va
     if V < 1.0:  # no meaningful track yet: fly at the envelope's middle along the acceleration
         course = compass_deg(ax, ay) if math.hypot(ax, ay) > 0 else 0.0
         mid = 0.5 * (envelope.airspeed_min + envelope.airspeed_max)
@@ -60,13 +76,20 @@ def acceleration_to_command(
     # The course of the velocity asked for one course-response time ahead. For small
     # accelerations this is a turn rate of a_n/V; when the law asks to reverse (a fixed wing
     # cannot brake through zero) it is a turn at the bank limit towards the asked velocity.
+    # The angle of that velocity, atan(a_n·tau/V), falls short of the a_n·tau/V a course loop
+    # of time constant tau needs to turn at a_n/V once a_n·tau/V nears 1: the slow downwind
+    # leg of a circle in wind (16 m/s over ground at 11 m/s of airspeed) got 78 % of its turn,
+    # so the larger of the two is asked.
     dx, dy = vx + ax * link.tau_course, vy + ay * link.tau_course
-    dpsi = math.atan2(tx * dy - ty * dx, tx * dx + ty * dy)  # left positive, in (-pi, pi]
+    cross = tx * dy - ty * dx  # a_n·tau
+    dpsi = math.atan2(cross, tx * dx + ty * dy)  # left positive, in (-pi, pi]
+    if abs(cross) / V > abs(dpsi):
+        dpsi = cross / V
     w_max = envelope.max_turn_rate(V)
     dpsi = min(max(dpsi, -w_max * link.tau_course), w_max * link.tau_course)
     course_math = math.atan2(ty, tx) + dpsi
     course = _deg360(90.0 - math.degrees(course_math))
-    return GuidedCommand(speed, course, envelope.max_lateral_accel, altitude)
+    return GuidedCommand(speed, course, envelope.max_lateral_accel, altitude, as_heading)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +99,7 @@ class Sent:
     airspeed: float | None = None
     course_deg: float | None = None
     altitude: float | None = None
+    heading: bool = False  # course_deg was sent as a heading
     t_airspeed: float = -math.inf
     t_course: float = -math.inf
     t_altitude: float = -math.inf
@@ -116,8 +140,10 @@ class CommandBudget:
                 return diff / band
             return 0.5 if now - t_old >= self.refresh_s else 0.0
 
+        # A switch between course and heading is a new setpoint whatever the angles.
+        course_old = s.course_deg if cmd.heading == s.heading else None
         for kind, old, new, band, t_old, wrap in (
-            ("course", s.course_deg, cmd.course_deg, link.deadband_course_deg, s.t_course, True),
+            ("course", course_old, cmd.course_deg, link.deadband_course_deg, s.t_course, True),
             ("airspeed", s.airspeed, cmd.airspeed, link.deadband_speed, s.t_airspeed, False),
             ("altitude", s.altitude, cmd.altitude, link.deadband_alt, s.t_altitude, False),
         ):
@@ -134,7 +160,7 @@ class CommandBudget:
         if out:
             upd = {}
             if "course" in out:
-                upd.update(course_deg=cmd.course_deg, t_course=now)
+                upd.update(course_deg=cmd.course_deg, t_course=now, heading=cmd.heading)
             if "airspeed" in out:
                 upd.update(airspeed=cmd.airspeed, t_airspeed=now)
             if "altitude" in out:

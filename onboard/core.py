@@ -27,6 +27,7 @@ from onboard.phases import (
     extrapolated,
     live_peers,
 )
+from onboard.wind import WindEstimator, ground_speed
 
 # MAVLink numbers the core speaks (ArduPlane's; see DESIGN.md).
 CMD_DO_SET_MODE = 176
@@ -68,6 +69,15 @@ class OwnState:
     armed: bool
     position_valid: bool = True
     flying: bool = True
+    # Optional, for the wind (onboard/wind.py); without either the core flies as in calm air.
+    # heading: true heading of the airframe, rad clockwise from north (MAVLink ATTITUDE.yaw):
+    #   with the airspeed it gives the air velocity, and ground minus air velocity the wind.
+    # wind: the autopilot's own wind estimate, (east, north) m/s of where the air mass goes
+    #   (ArduPilot's WIND message gives speed and the direction it blows FROM, deg:
+    #   east = -speed·sin(dir), north = -speed·cos(dir); onboard.wind.wind_from_meteo);
+    #   used instead of the heading when given.
+    heading: float | None = None
+    wind: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -144,6 +154,7 @@ class AgentCore:
     manager: PhaseManager = field(init=False)
     sequencer: TakeoffSequencer = field(init=False)
     budget: CommandBudget = field(init=False)
+    wind: WindEstimator = field(init=False)
     _last_mode: int | None = None
 
     def __post_init__(self) -> None:
@@ -152,6 +163,7 @@ class AgentCore:
         self.manager = PhaseManager(self.mission, self.sysid)
         self.sequencer = TakeoffSequencer(self.mission, self.sysid)
         self.budget = CommandBudget(self.mission.autopilot)
+        self.wind = WindEstimator(tau=self.mission.wind.filter_s)
 
     def step(
         self, now: float, own: OwnState, peers: list[PeerState],
@@ -166,6 +178,9 @@ class AgentCore:
         if own.mode != self._last_mode:
             self.budget.reset()  # a mode change clears ArduPlane's GUIDED overrides
             self._last_mode = own.mode
+        self.wind.update(now, own.vel, own.airspeed, own.heading, own.wind, own.flying)
+        V0 = self._nominal_speed()
+        self.manager.ground_speed = V0
         kin = Kinematics(own.pos, own.vel)
         d = self.manager.step(now, kin, peers, command, takeoff_done)
         zero = np.zeros(2)
@@ -189,7 +204,7 @@ class AgentCore:
         )[0]
         if s.omega0 != 0.0:
             acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
-                             m.V0, m.autopilot.tau_course)
+                             V0, m.autopilot.tau_course)
         others = [extrapolated(p) for p in live_peers(peers, self.sysid, m.peers.timeout)]
         avoid = (
             avoidance_acceleration(own.pos, np.array(others), m.safety.radius, m.safety.gain)
@@ -197,11 +212,21 @@ class AgentCore:
         )
         total = acc + avoid
         cmd = acceleration_to_command(
-            total, own.vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope, m.autopilot
+            total, own.vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope, m.autopilot,
+            own.heading,
         )
         for kind in self.budget.due(cmd, now):
             actions.append(guided_command(kind, cmd))
         return Tick(d, total, avoid, cmd, tuple(actions), True)
+
+    def _nominal_speed(self) -> float:
+        """Table I's V0 for the estimated wind: on every course its airspeed keeps the
+        mission's margin inside the envelope (onboard/wind.py); the mission's V0 in calm air."""
+        m = self.mission
+        if not m.wind.adapt_speed or not self.wind.valid:
+            return m.V0
+        e = m.envelope
+        return ground_speed(m.V0, self.wind.speed, e.airspeed_min, e.airspeed_max, m.wind.airspeed_margin)
 
 
 def _turn_back(acc: np.ndarray, rel: np.ndarray, vrel: np.ndarray, omega0: float, V0: float,
@@ -223,7 +248,9 @@ def guided_command(kind: str, cmd: GuidedCommand) -> MavCommand:
     if kind == "airspeed":
         return MavCommand(CMD_GUIDED_CHANGE_SPEED, (0.0, cmd.airspeed, 0.0, 0, 0, 0, 0))
     if kind == "course":
-        return MavCommand(CMD_GUIDED_CHANGE_HEADING, (0.0, cmd.course_deg % 360.0, cmd.lateral_accel, 0, 0, 0, 0))
+        kind_p1 = 1.0 if cmd.heading else 0.0  # 1 = the airframe's heading, 0 = course over ground
+        return MavCommand(CMD_GUIDED_CHANGE_HEADING,
+                          (kind_p1, cmd.course_deg % 360.0, cmd.lateral_accel, 0, 0, 0, 0))
     # DESIGN.md: a nonzero rate only creeps on ArduPlane; 0 climbs at the TECS limit.
     return MavCommand(CMD_GUIDED_CHANGE_ALTITUDE, (0.0, 0.0, 0.0, 0, 0, 0, cmd.altitude),
                       is_int=True, frame=FRAME_GLOBAL_INT)

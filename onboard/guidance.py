@@ -32,20 +32,27 @@ def beacon(center: ArrayLike) -> VirtualLeader:
 
 def circling_acceleration(
     pos: ArrayLike, vel: ArrayLike, center: ArrayLike, R0: float, omega0: float,
-    K_r: float, K_v: float,
+    K_r: float, K_v: float, a_max: float = float("inf"),
 ) -> Array:
     """u_d of Phase 3: drives a point onto the circle (center, R0) at angular speed omega0.
 
     It is law (3) for a team of one about the fixed centre: the same limit cycle (4), with
     K_r the radial stiffness and K_v both dampings (radial, and along-track through
     K_thetadot = K_v·R0², a time constant of 1/K_v on the speed).
+
+    |u_d| is capped at ``a_max``: near the centre the along-track damping, divided by r and
+    fed theta_dot ~ V/r, grows as 1/r² (a VL passing over the last waypoint once asked
+    100 m/s² and tore the formation apart), and inside the circle it asks to slow down to
+    omega0·r, below what a fixed wing can fly.
     """
     g = PlainGains(K_r=K_r, K_rdot=2.0 * math.sqrt(K_r), K_rtheta=0.0, K_theta=0.0,
                    K_thetadot=K_v * R0 * R0, K_thetad=0.0)
-    return accelerations(
+    u = accelerations(
         np.asarray(pos, dtype=float)[None, :], np.asarray(vel, dtype=float)[None, :],
         center, np.zeros(2), np.zeros(2), M=1, K=[0.0], r0=R0, omega0=omega0, gains=g,
     )[0]
+    n = float(np.hypot(u[0], u[1]))
+    return u * (a_max / n) if n > a_max else u
 
 
 def waypoint_acceleration(pos: ArrayLike, vel: ArrayLike, target: ArrayLike, V0: float,

@@ -191,6 +191,22 @@ class AutopilotLink:
 
 
 @dataclass(frozen=True, slots=True)
+class WindSettings:
+    """How the core handles the wind (onboard/wind.py).
+
+    The laws are in the ground frame; in a wind W the airspeed a ground speed V needs ranges
+    over [V - W, V + W] with the course. With ``adapt_speed`` the nominal ground speed of
+    Table I (V0 = |omega0|·R0 on the circles, and the VL's speed on the route) is raised or
+    lowered just enough for that range to keep ``airspeed_margin`` from each envelope limit;
+    in calm air, or a wind that already fits, it is the mission's V0.
+    """
+
+    adapt_speed: bool = True
+    airspeed_margin: float = 1.5  # m/s kept from airspeed_min and airspeed_max for control
+    filter_s: float = 20.0  # s, time constant of the wind estimate
+
+
+@dataclass(frozen=True, slots=True)
 class PeerSettings:
     """The peer link: publication rate and when a silent peer is gone."""
 
@@ -214,6 +230,7 @@ class Mission:
     transitions: Transitions = field(default_factory=Transitions)
     autopilot: AutopilotLink = field(default_factory=AutopilotLink)
     peers: PeerSettings = field(default_factory=PeerSettings)
+    wind: WindSettings = field(default_factory=WindSettings)
 
     @property
     def V0(self) -> float:
@@ -256,7 +273,7 @@ def loads(text: str, source: str = "<mission>") -> Mission:
 
 _SECTIONS = {
     "team", "origin", "waiting", "route", "envelope", "altitudes", "formation", "gains",
-    "safety", "transitions", "autopilot", "peers",
+    "safety", "transitions", "autopilot", "peers", "wind",
 }
 
 
@@ -333,7 +350,9 @@ def _build(doc: dict[str, Any]) -> Mission:
     if not isinstance(wps, list) or not wps:
         raise MissionError(f"route.waypoints = {wps!r}: at least one waypoint is required")
     points = tuple(_point(p, f"route.waypoints[{i}]", origin) for i, p in enumerate(wps))
-    acc = _number(r.get("acceptance_radius", Route.acceptance_radius), "route.acceptance_radius")
+    # Not Route.acceptance_radius: with slots=True that is the slot's descriptor, not 25.0.
+    default_acc = Route.__dataclass_fields__["acceptance_radius"].default
+    acc = _number(r.get("acceptance_radius", default_acc), "route.acceptance_radius")
     if acc <= 0:
         raise MissionError(f"route.acceptance_radius = {acc}: must be positive")
     d1 = math.dist(points[0].as_tuple(), center.as_tuple())
@@ -373,10 +392,18 @@ def _build(doc: dict[str, Any]) -> Mission:
     _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
     peers = _dataclass(PeerSettings, doc.get("peers", {}), "peers")
     _positive(peers, "peers", ("rate_hz", "timeout"))
+    wind = _dataclass(WindSettings, doc.get("wind", {}), "wind")
+    _positive(wind, "wind", ("filter_s",))
+    half = 0.5 * (envelope.airspeed_max - envelope.airspeed_min)
+    if not 0.0 <= wind.airspeed_margin < half:
+        raise MissionError(
+            f"wind.airspeed_margin = {wind.airspeed_margin}: must be in [0, {half:g}), half the "
+            f"envelope {envelope.airspeed_min}..{envelope.airspeed_max} m/s"
+        )
     return Mission(
         team=team, origin=origin, waiting=waiting, route=route, envelope=envelope,
         altitudes=altitudes, formation=formation, gains=gains, safety=safety,
-        transitions=transitions, autopilot=autopilot, peers=peers,
+        transitions=transitions, autopilot=autopilot, peers=peers, wind=wind,
     )
 
 

@@ -167,6 +167,16 @@ class PhaseManager:
     wp_index: int = 0
     _timers: _Timers = field(default_factory=_Timers)
     _x_d: tuple[float, float] = (0.0, 0.0)
+    # The nominal ground speed of Table I, set by the core for the wind (onboard/wind.py);
+    # None: the mission's V0 = |omega0|·R0.
+    ground_speed: float | None = None
+
+    def _V0(self) -> float:
+        return self.mission.V0 if self.ground_speed is None else self.ground_speed
+
+    def _omega0(self) -> float:
+        w = self.mission.waiting
+        return w.omega0 if self.ground_speed is None else w.direction * self.ground_speed / w.R0
 
     def __post_init__(self) -> None:
         w = self.mission.waiting
@@ -298,10 +308,10 @@ class PhaseManager:
             constraint = (members[0], m.formation.theta_d)
         if self.phase <= Phase.WAIT:
             M = m.waiting.M if (m.waiting.M and N % m.waiting.M == 0) else N
-            return Setting(self.phase, tuple(members), M, m.waiting.R0, m.waiting.omega0,
+            return Setting(self.phase, tuple(members), M, m.waiting.R0, self._omega0(),
                            "beacon", "none", None)
         if self.phase == Phase.TRANSITION:
-            return Setting(self.phase, tuple(members), 1, m.waiting.R0, m.waiting.omega0,
+            return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
                            "beacon", "none", None)
         motion = "circling" if self.phase == Phase.FORMATION else "waypoints"
         return Setting(self.phase, tuple(members), N, m.formation_radius(N), 0.0, "centroid",
@@ -315,19 +325,22 @@ class PhaseManager:
         g = m.gains
         if s.vl_motion == "circling":
             u_d = guidance.circling_acceleration(
-                pos, vel, m.waiting.center.as_tuple(), m.waiting.R0, m.waiting.omega0,
+                pos, vel, m.waiting.center.as_tuple(), m.waiting.R0, self._omega0(),
                 g.K_vl_r, g.K_vl_v,
             )
         else:
             wps = m.route.waypoints
             if self.wp_index < len(wps):
                 u_d = guidance.waypoint_acceleration(
-                    pos, vel, wps[self.wp_index].as_tuple(), m.V0, g.K_vl_v, g.vl_max_accel
+                    pos, vel, wps[self.wp_index].as_tuple(), self._V0(), g.K_vl_v, g.vl_max_accel
                 )
             else:  # route flown: the team circles the last waypoint in formation
+                # Capped at the steady circle's own need V0·|omega0|: from within the acceptance
+                # radius of the centre the law asks for braking below the airspeed floor, and
+                # members pinned at the floor cannot keep station.
                 u_d = guidance.circling_acceleration(
-                    pos, vel, wps[-1].as_tuple(), m.waiting.R0, m.waiting.omega0,
-                    g.K_vl_r, g.K_vl_v,
+                    pos, vel, wps[-1].as_tuple(), m.waiting.R0, self._omega0(),
+                    g.K_vl_r, g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
                 )
         return guidance.VirtualLeader(pos, vel, u_d)
 

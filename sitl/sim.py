@@ -157,7 +157,7 @@ class Simulation:
         st = ap.model.state
         return OwnState(
             t=now, pos=pos, vel=(ve, vn, vu), airspeed=st.airspeed, mode=int(ap.mode), armed=ap.armed,
-            position_valid=valid, flying=not st.on_ground,
+            position_valid=valid, flying=not st.on_ground, heading=st.heading,  # ATTITUDE.yaw
         )
 
     def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick) -> None:

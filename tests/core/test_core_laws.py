@@ -661,11 +661,14 @@ def test_command_never_leaves_the_envelope(env, link, ax, ay, speed, heading, ai
     change = math.radians(wrap180(cmd.course_deg - track))
     w_max = G * math.tan(math.radians(env.max_bank_deg)) / V
     assert abs(change) / link.tau_course <= w_max * (1 + 1e-9) + 1e-12
-    # and it is the commanded turn: towards the velocity asked tau_course ahead, clipped to the
-    # bank limit (compass turns clockwise); for small accelerations a turn rate of a_n/V
+    # and it is the commanded turn: towards the velocity asked tau_course ahead, or a turn rate of
+    # a_n/V held for tau_course if that is more, clipped to the bank limit (compass turns clockwise)
     tx, ty = vel[0] / V, vel[1] / V
     dx, dy = vel[0] + ax * link.tau_course, vel[1] + ay * link.tau_course
     want = math.atan2(tx * dy - ty * dx, tx * dx + ty * dy)
+    a_n = tx * ay - ty * ax
+    if abs(a_n) * link.tau_course / V > abs(want):
+        want = a_n * link.tau_course / V
     w = min(max(want, -w_max * link.tau_course), w_max * link.tau_course)
     if abs(w) < math.pi - 1e-6:
         assert change == pytest.approx(-w, abs=1e-9)

@@ -1,0 +1,36 @@
+"""The mission of Section III in a 5 m/s wind with 1.5 m of GPS noise, judged from the true positions.
+
+The paper's V0 = 15 m/s puts the downwind leg at AIRSPEED_MIN in this wind: the core must
+estimate the wind, fly its air velocity, and choose the nominal ground speed for the envelope.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from onboard.mission import load
+from sitl.sim import SimConfig, simulate
+
+PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def mission():
+    return load(PAPER)
+
+
+@pytest.mark.parametrize("direction", [90.0, 200.0])
+def test_paper_mission_in_wind_with_gps_noise(mission, direction):
+    rec = simulate(mission, SimConfig(n=3, seed=0, gps_noise=1.5, wind=(5.0, direction)))
+    rep = rec.report()
+    assert rep["completed"], rep["transitions"]
+    tr = rep["transitions"]
+    assert tr["1"] < tr["2"] < tr["3"] < tr["4"]
+    for h in rec.phases.values():
+        assert [p for p, _ in h] == [0, 1, 2, 3, 4]
+    assert rep["formation"]["pair_error_m"]["p95"] <= 2.0
+    assert rep["min_separation_m"] >= mission.safety.min_separation
+    # Every GUIDED setpoint was one ArduPlane accepts (no FAILED airspeed, no DENIED heading).
+    assert not [k for k in rep["bus"] if k.startswith(("nack_43000", "nack_43002"))]
