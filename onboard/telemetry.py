@@ -19,6 +19,7 @@ from typing import Any
 
 from onboard.core import OwnState
 from onboard.mission import Origin
+from onboard.wind import wind_from_meteo
 
 GPS_FIX_3D = 3
 MAV_MODE_FLAG_SAFETY_ARMED = 128
@@ -61,7 +62,8 @@ class TelemetryFusion:
         self.position_wall: float | None = None
         self.fix_type: int | None = None
         self.airspeed: float | None = None
-        self.yaw: float | None = None  # rad, ATTITUDE
+        self.yaw: float | None = None  # rad clockwise from north, ATTITUDE
+        self.wind: tuple[float, float] | None = None  # (east, north) m/s the air moves, ArduPilot's WIND
         self.landed_state: int | None = None
         self.alt_rel: float | None = None
         self.unix_minus_boot: float | None = None  # s, from SYSTEM_TIME
@@ -108,6 +110,8 @@ class TelemetryFusion:
             self.airspeed = float(msg.airspeed)
         elif mtype == "ATTITUDE":
             self.yaw = float(msg.yaw)
+        elif mtype == "WIND":  # ArduPilot's own estimate, direction the wind comes *from*
+            self.wind = wind_from_meteo(float(msg.speed), float(msg.direction))
         elif mtype == "EXTENDED_SYS_STATE":
             self.landed_state = int(msg.landed_state)
         return False
@@ -147,4 +151,5 @@ class TelemetryFusion:
             t=self.time(), pos=pos, vel=(p.ve, p.vn, -p.vd),
             airspeed=self.airspeed if self.airspeed is not None else speed,
             mode=self.mode, armed=self.armed, position_valid=valid, flying=self.flying(),
+            heading=self.yaw, wind=self.wind,
         )

@@ -50,6 +50,11 @@ def test_position_in_the_mission_frame_with_the_autopilots_time() -> None:
     assert own.pos[2] == pytest.approx(60.0, abs=0.01)
     assert own.vel == pytest.approx((-3.0, 12.0, -1.5))
     assert own.airspeed == pytest.approx(16.5) and own.position_valid and own.flying
+    assert own.heading is None and own.wind is None  # not heard yet: the core flies as in calm air
+    f.feed(_from(mav.MAVLink_attitude_message(7300, 0.1, 0.05, -1.2, 0, 0, 0)), 0.2)
+    f.feed(_from(mav.MAVLink_wind_message(90.0, 5.0, 0.0)), 0.2)  # 5 m/s from the east
+    own = f.own_state()
+    assert own.heading == pytest.approx(-1.2) and own.wind == pytest.approx((-5.0, 0.0))
 
 
 def test_zero_position_and_lost_fix_are_invalid() -> None:
