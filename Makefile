@@ -17,7 +17,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/vl-sitl sim --mission examples/paper.toml --out runs/demo  # until `vl-sitl demo` lands (issue 6)
+	$(BIN)/vl-sitl demo --out runs/demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

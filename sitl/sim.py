@@ -35,6 +35,7 @@ class SimConfig:
     kills: tuple[tuple[int, float], ...] = ()  # (sysid, t)
     joins: tuple[tuple[int, float], ...] = ()  # (sysid, boot time)
     auto_go: bool = True
+    abort_in_phase: int | None = None  # the operator aborts once, 10 s after the team entered this phase
     max_time: float = 1500.0
     tail_s: float = 10.0  # flown after the route is complete
 
@@ -95,6 +96,8 @@ class Simulation:
         self._bus: list[tuple[float, int, int, int, PeerState, float]] = []  # heap
         self._seq = 0
         self.go_epoch: int | None = None
+        self._abort_due: float | None = None
+        self.aborted_at: float | None = None
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> FlightRecord:
@@ -132,6 +135,8 @@ class Simulation:
                 self._publish(now, a, own, tick)
             if cfg.auto_go:
                 self._maybe_go(now)
+            if cfg.abort_in_phase is not None and self.aborted_at is None:
+                self._maybe_abort(now, cfg.abort_in_phase)
             live = [a for a in self.agents if a.alive(now)]
             if live and all(a.last and a.last.decision.flags & Flag.COMPLETE for a in live):
                 done_at = done_at if done_at is not None else now
@@ -202,6 +207,23 @@ class Simulation:
             if self.cfg.loss > 0 and self.rng.random() < self.cfg.loss:
                 continue  # this agent missed it: it must follow its peers
             a.pending_cmd = OperatorCommand(CommandKind.GO, epoch)
+
+
+    def _maybe_abort(self, now: float, phase: int) -> None:
+        """`vl-gcs abort` 10 s into ``phase``: every agent back to Phase 1, then a fresh `go`."""
+        live = [a for a in self.agents if a.alive(now) and a.last is not None]
+        if self._abort_due is None:
+            if live and all(a.last.decision.phase >= phase for a in live):
+                self._abort_due = now + 10.0
+            return
+        if now < self._abort_due:
+            return
+        epoch = max(a.last.decision.epoch for a in live) + 1
+        self.aborted_at = now
+        self.go_epoch = None  # the operator may give `go` again once the team is ready
+        self.record.event(now, 0, f"operator abort (epoch {epoch})")
+        for a in live:
+            a.pending_cmd = OperatorCommand(CommandKind.ABORT, epoch)
 
 
 def simulate(mission: Mission, cfg: SimConfig) -> FlightRecord:

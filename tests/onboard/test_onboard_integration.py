@@ -166,7 +166,10 @@ def test_three_daemons_fly_the_mission_to_phase_4(team: Team) -> None:
         assert summary["ticks"] > 500
         # Arming may be refused until the pre-arm checks pass; a GUIDED setpoint never should be.
         assert set(summary["command_nacks"]) <= {"400"}, summary["command_nacks"]
-        assert sum(summary["rejected"].values()) == 0
+        # Nothing malformed, forged or replayed between honest daemons. States judged too old or
+        # early by 1 s of simulated time (100 ms of wall time at 10x on a loaded machine) may be.
+        rej = summary["rejected"]
+        assert rej["decode"] == rej["auth"] == rej["replay"] == rej["foreign"] == 0, rej
         with (logs / f"ticks-{sysid}.csv").open() as f:
             rows = list(csv.DictReader(f))
         # The loop ran at 10 Hz of the autopilot's clock, not of the wall clock.

@@ -9,7 +9,7 @@ import pytest
 
 from onboard.mission import load
 from onboard.phases import Phase
-from sitl.sim import SimConfig, simulate
+from sitl.sim import SimConfig, Simulation, simulate
 
 PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
 
@@ -88,3 +88,29 @@ def test_lossy_slow_bus_agreement(mission):
     for r in rec.ticks:
         by_t.setdefault(r[0], []).append(r[2])
     assert max(max(v) - min(v) for v in by_t.values()) <= 1
+
+
+def test_abort_in_phase_3_returns_the_team_to_the_phase_1_splay(mission, tmp_path):
+    sim = Simulation(mission, SimConfig(n=3, seed=2, abort_in_phase=3))
+    rec = sim.run()
+    rep = rec.write(tmp_path)
+    t_abort = sim.aborted_at
+    assert t_abort is not None
+    # Every agent went 3 -> 1 at the abort, within a tick of each other.
+    for sysid, hist in rec.phases.items():
+        back = [t for (p, t), (q, _) in zip(hist[1:], hist[:-1], strict=True) if p == 1 and q == 3]
+        assert len(back) == 1 and abs(back[0] - t_abort) <= 0.3, (sysid, hist)
+    # The splay re-forms on the waiting circle, judged from the truth: 120 deg apart, at R0.
+    t, P = rec.positions()
+    w = mission.waiting
+    ready_again = [r[0] for r in rec.ticks if r[0] > t_abort and r[2] == 1 and r[4] & 4]
+    assert ready_again, "the team never became ready again after the abort"
+    i = int(np.searchsorted(t, min(ready_again) + 10.0))
+    rel = P[i, :, :2] - np.array(w.center.as_tuple())
+    radius = np.hypot(*rel.T)
+    assert np.all(np.abs(radius - w.R0) <= 5.0)
+    ang = np.sort(np.arctan2(rel[:, 1], rel[:, 0]))
+    gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
+    assert np.all(np.abs(np.degrees(gaps) - 120.0) <= 15.0)
+    # A fresh go after the abort: the mission is then flown to the end.
+    assert rep["completed"]
