@@ -8,7 +8,9 @@ runs at the autopilot's pace under the SITL's speedup as in flight. What it does
 Failsafes that are the daemon's (the phase manager handles lost peers and N):
 
 * telemetry silent for ``autopilot.telemetry_timeout`` s (wall clock: the autopilot's own
-  clock is what stopped) -> no commands, an event and a warning, until it comes back;
+  clock is what stopped) -> no commands and no heartbeats, an event and a warning, until it
+  comes back: a companion that cannot hear its aircraft is not flying it, and its silence lets
+  the autopilot's GCS failsafe act if the loss lasts (else the last heading hold flies on);
 * position invalid (GPS lost, estimator without origin) while we fly GUIDED -> LOITER;
 * every peer lost -> the core flies on as a team of one; we report it;
 * SIGINT/SIGTERM -> LOITER if we were flying it, then a clean exit;
@@ -195,7 +197,9 @@ class Daemon:
                 self.fusion.feed(msg, time.monotonic())
                 if self.fusion.position is not None and self.fusion.unix_minus_boot is not None:
                     self.clock.observe(time.monotonic(), self.fusion.time())
-            if self.fusion.mode is not None and time.monotonic() - self._last_hb_wall >= 1.0:
+            # Not a word to an autopilot outside the team: a heartbeat would arm its GCS failsafe.
+            heard = self.fusion.mode is not None and self.fusion.sysid in self.mission.team.sysids
+            if heard and time.monotonic() - self._last_hb_wall >= 1.0:
                 self._last_hb_wall = time.monotonic()
                 self.link.heartbeat()
 
@@ -289,14 +293,16 @@ class Daemon:
         return True
 
     def _housekeeping(self, wall: float) -> None:
-        """What must happen even when telemetry stops: heartbeats, the telemetry failsafe, status."""
+        """What must happen even when telemetry stops: the telemetry failsafe, status to the operator."""
         last = self.fusion.last_rx_wall
         if last is not None and wall - last > self.mission.autopilot.telemetry_timeout and not self._telemetry_lost:
             self._telemetry_lost = True
             self.stats.telemetry_losses += 1
             self._event(EventCode.WARNING, "telemetry lost: not commanding")
-        if wall - self._last_hb_wall >= (1.0 if self._telemetry_lost else 5.0):
+        if not self._telemetry_lost and wall - self._last_hb_wall >= 5.0:
             # Normally heartbeats follow the autopilot's clock (in _tick); this is the fallback.
+            # Deaf, we stay silent: heartbeats would hold off the GCS failsafe of an aircraft we
+            # no longer control, leaving it on its last GUIDED overrides.
             self._last_hb_wall = wall
             self.link.heartbeat()
         if self._telemetry_lost and wall - self._last_status_wall >= 1.0:

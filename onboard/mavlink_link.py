@@ -97,6 +97,9 @@ class MavlinkLink:
                 self.conn = mavutil.mavlink_connection(
                     self.url, source_system=self.config.source_system,
                     source_component=self.config.source_component, autoreconnect=True,
+                    # One attempt per call: pymavlink's own retries sleep 1 s each (overshooting the
+                    # deadline) and print to stdout; this loop retries until the deadline instead.
+                    retries=0,
                 )
                 break
             except OSError as e:  # not listening yet (the autopilot is booting): try again

@@ -242,6 +242,7 @@ class Autopilot:
         self.home_set = False
         self.home = home
         self.gps_offset_ne = (0.0, 0.0)  # GPS glitch (m): moves the estimate, not the truth
+        self.gps_lost = False  # GPS loss: no fix, the estimator dead-reckons
         self._gps_noise = (0.0, 0.0, 0.0)
         self._next_gps_epoch = boot_time
         self.statustext: deque[tuple[int, str]] = deque(maxlen=64)  # (MAV_SEVERITY, text)
@@ -281,7 +282,7 @@ class Autopilot:
         return self._since_boot(now) >= self.settle_s
 
     def _gps_fix(self) -> bool:
-        return self._since_boot() >= min(2.0, self.settle_s)
+        return not self.gps_lost and self._since_boot() >= min(2.0, self.settle_s)
 
     def _apply_params(self) -> None:
         """Push the parameters that shape the airframe's envelope into the model."""

@@ -10,7 +10,7 @@ import math
 import signal
 import sys
 
-from sitl.faults import FaultPlan, parse_at, parse_glitch, parse_loss
+from sitl.faults import FaultPlan, parse_at, parse_glitch, parse_gps_loss, parse_loss
 from sitl.mavlink_server import Swarm
 from sitl.truth import TruthRecorder
 
@@ -102,6 +102,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gps-glitch", type=_wrap(parse_glitch), action="append", default=[],
                    metavar="SYSID@T:N,E[:DUR]",
                    help="shift SYSID's reported position by N,E metres at T (for DUR s)")
+    p.add_argument("--gps-loss", type=_wrap(parse_gps_loss), action="append", default=[],
+                   metavar="SYSID@T[:DUR]",
+                   help="SYSID's GPS loses its fix at T (for DUR s); the estimator dead-reckons")
     p.add_argument("--duration", type=_positive, metavar="S",
                    help="stop after S simulated seconds (default: run until interrupted)")
     p.add_argument("-v", "--verbose", action="store_true", help="log rejected input")
@@ -124,6 +127,7 @@ def main(args: argparse.Namespace) -> int:
     for sid, t in args.kill:
         faults.kill(sid, t)
     faults.glitches.extend(args.gps_glitch)
+    faults.gps_losses.extend(args.gps_loss)
     truth = TruthRecorder() if args.truth else None
     swarm = Swarm(args.n, base_port=args.base_port, speedup=args.speedup, home=args.home,
                   wind=args.wind, gps_sigma=args.gps_noise, seed=args.seed,

@@ -1,10 +1,11 @@
-"""Fault injection for the stub vehicles: packet loss, link cut, vehicle lost, GPS glitch.
+"""Fault injection for the stub vehicles: packet loss, link cut, vehicle lost, GPS glitch, GPS loss.
 
 A :class:`FaultPlan` is pure data plus a seeded random generator; the server consults it
 for every MAVLink packet (:meth:`FaultPlan.drop`) and applies scheduled events at the
 right simulated time (:meth:`FaultPlan.due`). Times are simulated seconds on the swarm
 clock. The same plan can be filled from the command line (:func:`parse_loss`,
-:func:`parse_at`, :func:`parse_glitch`) or from a test through its methods.
+:func:`parse_at`, :func:`parse_glitch`, :func:`parse_gps_loss`) or from a test through its
+methods.
 """
 
 from __future__ import annotations
@@ -28,6 +29,19 @@ class GpsGlitch:
 
 
 @dataclass
+class GpsLoss:
+    """``sysid``'s GPS loses its fix from ``start`` for ``duration`` seconds: GPS_RAW_INT reports
+    fix type 1 (no fix), no satellites and lat/lon 0. The estimator keeps its origin and
+    dead-reckons, as ArduPlane's EKF does for a while on airspeed, so GLOBAL_POSITION_INT goes on and modes
+    that need a position (LOITER, RTL) are still accepted: telling "no fix" from "a position" is
+    the companion's job."""
+
+    sysid: int
+    start: float
+    duration: float = math.inf
+
+
+@dataclass
 class FaultPlan:
     """Faults per system id. ``loss`` is the probability (0..1) of dropping each MAVLink
     packet in either direction; ``cut_at`` is when a vehicle's link goes silent (TCP stays
@@ -39,6 +53,7 @@ class FaultPlan:
     restore_at: dict[int, float] = field(default_factory=dict)
     kill_at: dict[int, float] = field(default_factory=dict)
     glitches: list[GpsGlitch] = field(default_factory=list)
+    gps_losses: list[GpsLoss] = field(default_factory=list)
     seed: int = 0
     dropped: dict[int, int] = field(default_factory=dict)  # packets dropped, per sysid
 
@@ -71,6 +86,12 @@ class FaultPlan:
                    duration: float = math.inf) -> None:
         """Schedule a GPS glitch (see :class:`GpsGlitch`)."""
         self.glitches.append(GpsGlitch(sysid, start, north, east, duration))
+
+    def gps_loss(self, sysid: int, at: float = 0.0, until: float | None = None) -> None:
+        """Lose ``sysid``'s GPS fix from simulated time ``at`` (until ``until``); see :class:`GpsLoss`."""
+        if until is not None and until <= at:
+            raise ValueError(f"GPS loss must end after it starts, got {at}..{until}")
+        self.gps_losses.append(GpsLoss(sysid, at, math.inf if until is None else until - at))
 
     # ---------------------------------------------------------------- queries
     def link_up(self, sysid: int, now: float) -> bool:
@@ -105,6 +126,10 @@ class FaultPlan:
                 e += g.east
         return (n, e)
 
+    def gps_lost(self, sysid: int, now: float) -> bool:
+        """True while a :class:`GpsLoss` of ``sysid`` is active."""
+        return any(g.sysid == sysid and g.start <= now < g.start + g.duration for g in self.gps_losses)
+
 
 def parse_loss(text: str) -> tuple[int, float]:
     """``SYSID:P`` -> (sysid, probability)."""
@@ -138,3 +163,13 @@ def parse_glitch(text: str) -> GpsGlitch:
     if not (math.isfinite(n) and math.isfinite(e)) or dur <= 0.0:
         raise ValueError(f"bad glitch {text!r}")
     return GpsGlitch(sysid, at, n, e, dur)
+
+
+def parse_gps_loss(text: str) -> GpsLoss:
+    """``SYSID@T[:DURATION]`` (seconds) -> :class:`GpsLoss`."""
+    head, sep, dur_text = text.partition(":")
+    sysid, at = parse_at(head)
+    dur = float(dur_text) if sep else math.inf
+    if not dur > 0.0:
+        raise ValueError(f"expected SYSID@T[:DURATION] with DURATION > 0, got {text!r}")
+    return GpsLoss(sysid, at, dur)

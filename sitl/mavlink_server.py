@@ -109,6 +109,11 @@ class LinkStats:
     errors: int = 0  # exceptions while handling a message (logged, then ignored)
     dropped_slow: int = 0  # not sent because the client does not read
     rejected: dict[str, int] = field(default_factory=dict)
+    # What the clients sent, by message type: handled, and lost to the fault plan (a cut link
+    # or random loss). Tests read them to prove what a client did or did not send.
+    received_by_type: dict[str, int] = field(default_factory=dict)
+    dropped_in_by_type: dict[str, int] = field(default_factory=dict)
+    commands: dict[int, int] = field(default_factory=dict)  # COMMAND_LONG/_INT by MAV_CMD
 
 
 class Client:
@@ -210,8 +215,10 @@ class VehicleServer:
                 self.stats.unknown_id += 1
                 continue
             if self.swarm.faults.drop(self.sysid, now):
+                self.stats.dropped_in_by_type[t] = self.stats.dropped_in_by_type.get(t, 0) + 1
                 continue
             self.stats.received += 1
+            self.stats.received_by_type[t] = self.stats.received_by_type.get(t, 0) + 1
             try:
                 self._handle(client, m, now)
             except Exception:
@@ -309,6 +316,7 @@ class VehicleServer:
                  is_int: bool, frame: int, now: float) -> None:
         """Commands about the link itself are answered here; the rest by the autopilot."""
         ap = self.ap
+        self.stats.commands[command] = self.stats.commands.get(command, 0) + 1
         if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             res = self._set_interval(client, p[0], p[1], now)
         elif command == mav.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -606,6 +614,7 @@ class Swarm:
             for v in self.vehicles:
                 if not v.lost:
                     v.ap.gps_offset_ne = self.faults.gps_offset(v.sysid, t)
+                    v.ap.gps_lost = self.faults.gps_lost(v.sysid, t)
                     v.ap.advance_to(t)
             self.now = max(self.now, t)
             if self.truth is not None and self.truth.next_t <= self.now + 1e-9:

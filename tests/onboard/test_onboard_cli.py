@@ -1,0 +1,164 @@
+"""``vl-onboard`` refuses what the operator got wrong before a byte goes to the autopilot.
+
+Each case runs the real daemon process against a stub vehicle that is listening, and checks
+three things: the exit status (2 for bad input, 1 for an autopilot that cannot be reached or is
+the wrong one), exactly one line on stderr naming the problem (no traceback), and that the stub
+saw nothing from the daemon: no connection for what is refused at start-up, no MAVLink message
+at all for an autopilot that is refused once heard.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from test_onboard_integration import free_ports, wait_until
+
+from protocol.keys import write_key_file
+from sitl.autopilot import Mode
+from sitl.mavlink_server import Swarm, SwarmThread, start_in_thread
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+MISSION = ROOT / "examples" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def stub() -> Iterator[SwarmThread]:
+    # Four vehicles: sysid 4 is outside paper.toml's team [1, 2, 3].
+    base = free_ports(4, step=10)[0]
+    h = start_in_thread(Swarm(4, base_port=base, speedup=10.0))
+    try:
+        yield h
+    finally:
+        h.stop()
+
+
+def url(h: SwarmThread, sysid: int = 1) -> str:
+    return f"tcp:127.0.0.1:{h.swarm.vehicle(sysid).port}"
+
+
+def env_without_key() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "VLSWARM_KEY"}
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def run_daemon(args: list[str], env: dict[str, str] | None = None,
+               timeout: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "onboard.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env or env_without_key())
+
+
+LOG_RECORD = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (DEBUG|INFO) ")
+
+
+def assert_refused(r: subprocess.CompletedProcess, status: int, *words: str) -> None:
+    # Once connected the daemon logs its progress (INFO); the refusal is the one other line.
+    lines = [ln for ln in r.stderr.strip().splitlines() if not LOG_RECORD.match(ln)]
+    assert r.returncode == status, r.stderr
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr + r.stdout
+    assert r.stdout == "", r.stdout  # nothing printed behind the operator's back (pymavlink retries)
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def snapshot(h: SwarmThread, sysid: int = 1) -> tuple:
+    v = h.swarm.vehicle(sysid)
+    return h.call(lambda: (v.stats.connections, v.stats.received, v.ap.armed, int(v.ap.mode)))
+
+
+@pytest.fixture
+def key_file(tmp_path: Path) -> Path:
+    p = tmp_path / "swarm.key"
+    write_key_file(p)
+    return p
+
+
+def broken_mission(tmp_path: Path) -> Path:
+    text = MISSION.read_text().replace("R0 = 60.0", "R0 = -60.0")
+    assert "R0 = -60.0" in text
+    p = tmp_path / "broken.toml"
+    p.write_text(text)
+    return p
+
+
+CASES = {
+    # name: (args after the fixture's, expected status, words of the message)
+    "missing mission": (lambda tmp, key, u: ["--mission", str(tmp / "nope.toml"), "--mavlink", u,
+                                             "--key-file", str(key)], 2, ("nope.toml",)),
+    "mission error": (lambda tmp, key, u: ["--mission", str(broken_mission(tmp)), "--mavlink", u,
+                                           "--key-file", str(key)], 2, ("waiting.R0", "-60")),
+    "http url": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", "http://x", "--key-file", str(key)],
+                 2, ("--mavlink", "tcp:HOST:PORT")),
+    "url without port": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", "tcp:host",
+                                              "--key-file", str(key)], 2, ("--mavlink",)),
+    "sysid not in team": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u, "--sysid", "7",
+                                               "--key-file", str(key)], 2, ("--sysid 7", "team")),
+    "no key": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u], 2, ("no swarm key", "--insecure")),
+    "missing zenoh config": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u, "--key-file", str(key),
+                                                  "--zenoh-config", str(tmp / "nope.json5")], 2, ("--zenoh-config",)),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_is_refused_before_connecting(case: str, stub: SwarmThread, tmp_path: Path, key_file: Path) -> None:
+    make, status, words = CASES[case]
+    before = snapshot(stub)
+    r = run_daemon(make(tmp_path, key_file, url(stub)))
+    assert_refused(r, status, *words)
+    after = snapshot(stub)
+    assert after == before  # no connection, no message; still disarmed, mode unchanged
+    assert after[2] is False and after[3] == Mode.MANUAL
+
+
+def test_group_readable_key_file_is_refused(stub: SwarmThread, key_file: Path) -> None:
+    key_file.chmod(0o640)
+    before = snapshot(stub)
+    r = run_daemon(["--mission", str(MISSION), "--mavlink", url(stub), "--key-file", str(key_file)])
+    assert_refused(r, 2, str(key_file), "too open", "chmod 600")
+    assert snapshot(stub) == before
+
+
+def test_bad_key_in_environment_is_refused_even_with_insecure(stub: SwarmThread) -> None:
+    before = snapshot(stub)
+    env = dict(env_without_key(), VLSWARM_KEY="not a key!")
+    r = run_daemon(["--mission", str(MISSION), "--mavlink", url(stub), "--insecure"], env=env)
+    assert_refused(r, 2, "key")  # a typo must not silently downgrade to the public demo key
+    assert snapshot(stub) == before
+
+
+def test_autopilot_outside_the_team_is_refused_without_a_word_sent(stub: SwarmThread, key_file: Path) -> None:
+    before = snapshot(stub, 4)
+    r = run_daemon(["--mission", str(MISSION), "--mavlink", url(stub, 4), "--key-file", str(key_file),
+                    "--connect-timeout", "10"])
+    assert_refused(r, 1, "autopilot sysid 4", "team.sysids [1, 2, 3]")
+    v = stub.swarm.vehicle(4)
+    wait_until(lambda: stub.call(lambda: len(v.clients)) == 0, 5, "the daemon's connection closed")
+    conns, received, armed, mode = snapshot(stub, 4)
+    assert conns == before[0] + 1  # it listened...
+    assert received == before[1]  # ...and said nothing: not even a heartbeat to arm the GCS failsafe
+    assert (armed, mode) == (False, Mode.MANUAL)
+
+
+def test_no_autopilot_gives_up_at_the_connect_timeout(tmp_path: Path, key_file: Path) -> None:
+    port = free_ports(1)[0]  # nobody listens
+    args = ["--mission", str(MISSION), "--mavlink", f"tcp:127.0.0.1:{port}", "--key-file", str(key_file)]
+    # The same process refusing at once: what starting Python and the imports cost here.
+    t0 = time.monotonic()
+    assert_refused(run_daemon([*args, "--zenoh-config", str(tmp_path / "nope.json5")]), 2)
+    startup = time.monotonic() - t0
+    timeout = 3.0
+    t0 = time.monotonic()
+    r = run_daemon([*args, "--connect-timeout", str(timeout)])
+    waited = time.monotonic() - t0 - startup
+    assert_refused(r, 1, "cannot connect", f"127.0.0.1:{port}")
+    assert timeout - 0.5 <= waited <= timeout + 1.0, f"gave up after {waited:.2f} s (+{startup:.2f} s start-up)"
