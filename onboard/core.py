@@ -97,7 +97,9 @@ class TakeoffSequencer:
     mission: Mission
     sysid: int
     retry_s: float = 1.5
-    climb_fraction: float = 0.7
+    # Within this of its layer the climb is over. Nearer than the layers' spacing: an aircraft
+    # heading for WP0 below its layer would cross the layer of one already circling there.
+    climb_margin: float = 3.0
     min_climb: float = 20.0  # m: below this the climb is not over, whatever the autopilot's TKOFF_ALT
     level_s: float = 3.0  # s of level flight above min_climb: the autopilot's TKOFF_ALT is reached
     wp0_radius: float = 20.0
@@ -132,7 +134,7 @@ class TakeoffSequencer:
             level = own.pos[2] >= self.min_climb and abs(own.vel[2]) < 0.5
             self._level_since = (self._level_since if self._level_since is not None else now) if level else None
             levelled = self._level_since is not None and now - self._level_since >= self.level_s
-            if own.pos[2] >= self.climb_fraction * layer or levelled:
+            if own.pos[2] >= layer - self.climb_margin or levelled:
                 self.state = "goto_wp0"
                 retry = True
         if self.state == "goto_wp0":
