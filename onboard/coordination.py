@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
@@ -57,10 +58,17 @@ def pattern_gains(M: int, magnitude: float = 1.0) -> Array:
 
     K_m > 0 for m < M and K_M < 0.
     """
+    return _pattern_gains(int(M), float(magnitude)).copy()
+
+
+@lru_cache(maxsize=256)
+def _pattern_gains(M: int, magnitude: float) -> Array:
+    """pattern_gains, cached read-only: the core asks for the same gains every tick."""
     if M < 1:
         raise ValueError(f"M = {M}: must be at least 1")
-    K = np.full(M, float(magnitude))
-    K[-1] = -float(magnitude)
+    K = np.full(M, magnitude)
+    K[-1] = -magnitude
+    K.setflags(write=False)
     return K
 
 
@@ -69,24 +77,60 @@ def pattern_minimum(N: int, M: int, K: ArrayLike) -> float:
     return float(np.asarray(K, dtype=float)[M - 1]) * N / (2.0 * M * M)
 
 
+# Below this many harmonics (M·N) the complex exponentials are cheaper than the products.
+_EXP_MAX = 256
+
+
+def _powers(z: NDArray[np.complex128], M: int) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
+    """(A, B) with A[a] = z^(a+1), B[b] = z^(b·n) for n = len(A): z^m = B[(m-1)//n]·A[(m-1)%n].
+
+    exp(i·m·theta) by products of exp(i·theta) instead of M·N complex exponentials (15x slower
+    at M = N = 100); two short chains of about sqrt(M) products keep the rounding near 1e-14.
+    """
+    n = math.isqrt(M - 1) + 1
+    A = np.empty((n, z.size), dtype=complex)
+    A[0] = z
+    for a in range(1, n):
+        np.multiply(A[a - 1], z, out=A[a])
+    nb = (M - 1) // n + 1
+    B = np.empty((nb, z.size), dtype=complex)
+    B[0] = 1.0
+    for b in range(1, nb):
+        np.multiply(B[b - 1], A[n - 1], out=B[b])
+    return A, B
+
+
+def harmonics(theta: ArrayLike, M: int) -> NDArray[np.complex128]:
+    """exp(i·m·theta_j) for m = 1..M (rows) and every phase (columns): shape (M, N)."""
+    th = np.asarray(theta, dtype=float).reshape(-1)
+    if M * th.size <= _EXP_MAX:
+        return np.exp(1j * np.outer(_harmonic_numbers(M), th))
+    A, B = _powers(np.exp(1j * th), M)
+    return (B[:, None, :] * A[None, :, :]).reshape(-1, th.size)[:M]
+
+
 def order_parameters(theta: ArrayLike, M: int) -> NDArray[np.complex128]:
     """p_m = (1/N)·sum_j exp(i·m·theta_j) for m = 1..M: O(N·M)."""
-    th = np.asarray(theta, dtype=float)
-    m = np.arange(1, M + 1, dtype=float)
-    return np.exp(1j * np.outer(m, th)).mean(axis=1)
+    th = np.asarray(theta, dtype=float).reshape(-1)
+    if M * th.size <= _EXP_MAX:
+        return np.exp(1j * np.outer(_harmonic_numbers(M), th)).mean(axis=1)
+    A, B = _powers(np.exp(1j * th), M)
+    # sum_j B[b, j]·A[a, j] for every (b, a) is one small matrix product.
+    return (B @ A.T).reshape(-1)[:M] / th.size
 
 
-def potential(theta: ArrayLike, M: int, K: ArrayLike) -> float:
+def potential(theta: ArrayLike, M: int, K: ArrayLike, *, p: ArrayLike | None = None) -> float:
     """The (M,N)-potential U^{M,N}(theta), Eq. (1), through the order parameters.
 
     U = sum_m K_m/(2m²N)·sum_k sum_j cos m(theta_k - theta_j) = sum_m K_m·N/(2m²)·|p_m|².
+    ``p``: the order parameters of ``theta`` if already computed (order_parameters(theta, M)).
     """
     th = np.asarray(theta, dtype=float)
     N = th.size
     Kv = _gains(K, M)
-    p = order_parameters(th, M)
-    m = np.arange(1, M + 1, dtype=float)
-    return float(np.sum(Kv * N / (2.0 * m * m) * (p.real**2 + p.imag**2)))
+    p = order_parameters(th, M) if p is None else np.asarray(p)
+    m = _harmonic_numbers(M)
+    return float((Kv * N / (2.0 * m * m) * (p.real**2 + p.imag**2)).sum())
 
 
 def potential_gradient(theta: ArrayLike, M: int, K: ArrayLike) -> Array:
@@ -96,10 +140,18 @@ def potential_gradient(theta: ArrayLike, M: int, K: ArrayLike) -> Array:
     """
     th = np.asarray(theta, dtype=float)
     Kv = _gains(K, M)
-    m = np.arange(1, M + 1, dtype=float)
-    E = np.exp(1j * np.outer(m, th))  # (M, N)
+    m = _harmonic_numbers(M)
+    E = harmonics(th, M)  # (M, N)
     p = E.mean(axis=1)
     return -((Kv / m) @ (np.conj(p)[:, None] * E).imag)
+
+
+@lru_cache(maxsize=256)
+def _harmonic_numbers(M: int) -> Array:
+    """1.0, 2.0, ..., M (read-only, cached)."""
+    m = np.arange(1, M + 1, dtype=float)
+    m.setflags(write=False)
+    return m
 
 
 def potential_naive(theta: ArrayLike, M: int, K: ArrayLike) -> float:
@@ -136,8 +188,10 @@ def _gains(K: ArrayLike, M: int) -> Array:
 
 def polar(rel_pos: ArrayLike, rel_vel: ArrayLike) -> tuple[Array, Array, Array, Array]:
     """(r, theta, r_dot, theta_dot) of positions/velocities relative to the VL, Eq. (2)."""
-    P = np.atleast_2d(np.asarray(rel_pos, dtype=float))
-    W = np.atleast_2d(np.asarray(rel_vel, dtype=float))
+    P = np.asarray(rel_pos, dtype=float)
+    W = np.asarray(rel_vel, dtype=float)
+    if P.ndim != 2 or W.ndim != 2:
+        P, W = np.atleast_2d(P), np.atleast_2d(W)
     x, y = P[:, 0], P[:, 1]
     r = np.hypot(x, y)
     theta = np.arctan2(y, x)
@@ -166,6 +220,8 @@ def accelerations(
     constraint: tuple[int, float] | None = None,
     simplified: bool = False,
     agents: ArrayLike | None = None,
+    polar_state: tuple[Array, Array, Array, Array] | None = None,
+    p: ArrayLike | None = None,
 ) -> Array:
     """Accelerations of the agents ``agents`` (default all) of the team, Eqs. (3) and (11).
 
@@ -175,19 +231,23 @@ def accelerations(
     Section IV-B: u_r ~ -K_r(r-r0) - K_rdot·r_dot - |X_k'|·omega0 and
     u_theta ~ -(1/r)(K_theta·dU/dtheta_k + K_thetadot·(theta_dot_k - omega0)).
     Returns an array of shape (len(agents), 2).
+
+    A caller that already has the polar state of Eq. (2) of the whole team about this VL
+    (``polar(X - X_vl, V - V_vl)``) and its order parameters (``order_parameters(theta, M)``)
+    passes them as ``polar_state`` and ``p``: the result is the same, without the O(N·M) again.
     """
     X = np.asarray(X, dtype=float)
     V = np.asarray(V, dtype=float)
-    rel = X - np.asarray(X_vl, dtype=float)
-    vrel = V - np.asarray(V_vl, dtype=float)
-    r_all, theta, r_dot_all, theta_dot_all = polar(rel, vrel)
+    if polar_state is None:
+        polar_state = polar(X - np.asarray(X_vl, dtype=float), V - np.asarray(V_vl, dtype=float))
+    r_all, theta, r_dot_all, theta_dot_all = polar_state
     idx = np.arange(X.shape[0]) if agents is None else np.atleast_1d(np.asarray(agents))
 
     # Only the selected agents' gradient is needed, but p_m needs every phase: O(N·M).
     Kv = _gains(K, M)
-    m = np.arange(1, M + 1, dtype=float)
-    p = np.exp(1j * np.outer(m, theta)).mean(axis=1)
-    Ek = np.exp(1j * np.outer(m, theta[idx]))
+    m = _harmonic_numbers(M)
+    p = order_parameters(theta, M) if p is None else np.asarray(p)
+    Ek = harmonics(theta[idx], M)
     dU = -((Kv / m) @ (np.conj(p)[:, None] * Ek).imag)
 
     r = r_all[idx]
@@ -213,7 +273,10 @@ def accelerations(
         u_th = u_th - np.where(idx == j, g.K_thetad * np.sin(theta[j] - theta_d) / rs, 0.0)
     c, s = np.cos(th), np.sin(th)
     A = np.asarray(A_vl, dtype=float)
-    return np.stack((u_r * c - u_th * s + A[0], u_r * s + u_th * c + A[1]), axis=1)
+    out = np.empty((idx.size, 2))
+    out[:, 0] = u_r * c - u_th * s + A[0]
+    out[:, 1] = u_r * s + u_th * c + A[1]
+    return out
 
 
 def centre_of_mass(X: ArrayLike, V: ArrayLike) -> tuple[Array, Array]:

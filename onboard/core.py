@@ -172,8 +172,9 @@ class AgentCore:
         if d.phase == Phase.TAKEOFF or own.mode != MODE_GUIDED or not own.position_valid:
             # Not ours to fly: Phase 0 is the autopilot's, and a pilot's or a failsafe's mode
             # change is respected rather than fought.
-            flags = d.flags | (Flag.HOLD if d.phase != Phase.TAKEOFF else 0)
-            d = replace(d, flags=int(flags))
+            flags = int(d.flags | (Flag.HOLD if d.phase != Phase.TAKEOFF else 0))
+            if flags != d.flags:
+                d = replace(d, flags=flags)
             return Tick(d, zero, zero, None, tuple(actions), False)
 
         s = d.setting
@@ -182,18 +183,22 @@ class AgentCore:
         constraint = None
         if s.constraint is not None:
             constraint = (s.members.index(s.constraint[0]), s.constraint[1])
+        # The phase manager's polar state and p_m are those of this very team and VL.
         acc = co.accelerations(
             d.team_pos, d.team_vel, d.vl.pos, d.vl.vel, d.vl.acc, M=s.M, K=K, r0=s.r0,
             omega0=s.omega0, gains=m.gains, constraint=constraint, simplified=m.gains.simplified,
-            agents=[k],
+            agents=[k], polar_state=d.polar, p=d.order,
         )[0]
         if s.omega0 != 0.0:
             acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
                              m.V0, m.autopilot.tau_course)
-        others = [extrapolated(p) for p in live_peers(peers, self.sysid, m.peers.timeout)]
+        if d.peer_pos is not None:
+            others = d.peer_pos
+        else:
+            others = np.array([extrapolated(p) for p in live_peers(peers, self.sysid, m.peers.timeout)])
         avoid = (
-            avoidance_acceleration(own.pos, np.array(others), m.safety.radius, m.safety.gain)
-            if others else zero
+            avoidance_acceleration(own.pos, others, m.safety.radius, m.safety.gain)
+            if len(others) else zero
         )
         total = acc + avoid
         cmd = acceleration_to_command(

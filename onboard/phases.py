@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
+from itertools import chain
+from operator import attrgetter
 
 import numpy as np
 
@@ -88,6 +90,19 @@ def extrapolated(p: PeerState) -> tuple[float, float, float]:
     return (px + vx * p.age, py + vy * p.age, pz + vz * p.age)
 
 
+_NO_PEERS = np.zeros((0, 3))
+_NO_PEERS.setflags(write=False)
+
+
+def _peer_arrays(peers: list[PeerState]) -> tuple[np.ndarray, np.ndarray]:
+    """Every peer's extrapolated() position and its velocity at once: two (K, 3) arrays."""
+    n = len(peers)
+    P = np.fromiter(chain.from_iterable([p.kin.pos for p in peers]), float, 3 * n).reshape(n, 3)
+    W = np.fromiter(chain.from_iterable([p.kin.vel for p in peers]), float, 3 * n).reshape(n, 3)
+    age = np.fromiter([p.age for p in peers], float, n)
+    return P + W * age[:, None], W
+
+
 def live_peers(peers: list[PeerState], sysid: int, timeout: float) -> list[PeerState]:
     """The peers other than ``sysid`` heard within ``timeout``."""
     return [p for p in peers if p.age <= timeout and p.sysid != sysid]
@@ -124,6 +139,12 @@ class Decision:
     potential: float
     potential_min: float
     events: tuple[str, ...] = ()
+    # What the controller would otherwise compute again (O(N·M)): the polar state (2) of the
+    # team about the VL, (r, theta, r_dot, theta_dot) in setting.members order, and the order
+    # parameters p_1..p_M of its phases (those of ``potential``).
+    polar: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+    order: np.ndarray | None = None
+    peer_pos: np.ndarray | None = None  # (K, 3) every live peer's position, extrapolated
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,11 +153,19 @@ class _View:
     X: np.ndarray
     V: np.ndarray
     vl: guidance.VirtualLeader
-    r: np.ndarray
-    theta: np.ndarray
+    polar: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    p: np.ndarray
     U: float
     U_star: float
     k: int  # this agent's index in setting.members
+
+    @property
+    def r(self) -> np.ndarray:
+        return self.polar[0]
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.polar[1]
 
 
 @dataclass
@@ -167,9 +196,14 @@ class PhaseManager:
     wp_index: int = 0
     _timers: _Timers = field(default_factory=_Timers)
     _x_d: tuple[float, float] = (0.0, 0.0)
+    _beacon: guidance.VirtualLeader = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         w = self.mission.waiting
+        # Phases 1-2 share one beacon VL, read-only since every Decision of theirs carries it.
+        self._beacon = guidance.beacon(w.center.as_tuple())
+        for a in (self._beacon.pos, self._beacon.vel, self._beacon.acc):
+            a.setflags(write=False)
         xd = guidance.departure_point(w.center.as_tuple(), w.R0, w.direction,
                                       self.mission.route.waypoints[0].as_tuple())
         self._x_d = (float(xd[0]), float(xd[1]))
@@ -190,7 +224,7 @@ class PhaseManager:
         if command is not None and command.epoch > self.epoch:
             self._new_epoch(command.epoch, command.kind, events, "operator")
         # 2. A newer epoch seen in a peer's state: follow it as if commanded.
-        newest = max(live, key=lambda p: p.epoch, default=None)
+        newest = max(live, key=attrgetter("epoch"), default=None)
         if newest is not None and newest.epoch > self.epoch:
             kind = CommandKind.GO if newest.phase >= Phase.TRANSITION else CommandKind.ABORT
             self._new_epoch(newest.epoch, kind, events, f"peer {newest.sysid}")
@@ -207,12 +241,21 @@ class PhaseManager:
                 wps = [p.flags >> WP_SHIFT for p in same if p.phase == Phase.MISSION]
                 self.wp_index = max([self.wp_index, *wps])
 
-        members = [p for p in live if p.phase >= Phase.WAIT] if self.phase >= Phase.WAIT else []
+        wait = int(Phase.WAIT)
+        peer_pos = None
+        if self.phase >= wait:
+            peer_pos, peer_vel = _peer_arrays(live)
+            sel = [i for i, p in enumerate(live) if p.phase >= wait]
+            members = [live[i] for i in sel]
+            mpos, mvel = (peer_pos[sel], peer_vel[sel]) if len(sel) < len(live) else (peer_pos, peer_vel)
+        else:
+            members, mpos, mvel = [], _NO_PEERS, _NO_PEERS
         entered = self.phase
-        v = self._view(own, members)
-        flags = self._criteria(now, v, members, events)
+        v = self._view(own, members, mpos, mvel)
+        # No criterion applies in Phase 0, and entering Phase 1 restarts the filters.
+        flags = self._criteria(now, v, members, events) if self.phase >= wait else 0
         if self.phase != entered:  # a transition in this tick: Table I of the new phase
-            v = self._view(own, members)
+            v = self._view(own, members, mpos, mvel)
             flags = (flags & (Flag.READY | Flag.SYNCED | Flag.FORMED)) | self._criteria(
                 now, v, members, events
             )
@@ -222,22 +265,34 @@ class PhaseManager:
         return Decision(
             phase=self.phase, epoch=self.epoch, flags=int(flags), wp_index=self.wp_index,
             setting=v.setting, vl=v.vl, team_pos=v.X, team_vel=v.V, potential=v.U,
-            potential_min=v.U_star, events=tuple(events),
+            potential_min=v.U_star, events=tuple(events), polar=v.polar, order=v.p,
+            peer_pos=peer_pos,
         )
 
-    def _view(self, own: Kinematics, members: list[PeerState]) -> _View:
-        setting = self.setting(sorted([self.sysid, *(p.sysid for p in members)]))
-        pos = {self.sysid: own}
-        for p in members:
-            pos[p.sysid] = Kinematics(extrapolated(p), p.kin.vel)
-        X = np.array([pos[s].pos[:2] for s in setting.members], dtype=float)
-        V = np.array([pos[s].vel[:2] for s in setting.members], dtype=float)
+    def _view(self, own: Kinematics, members: list[PeerState], pos: np.ndarray, vel: np.ndarray) -> _View:
+        """The team in sysid order; ``pos``, ``vel`` (K, 3): where ``members`` are now, how fast."""
+        ids = [self.sysid, *(p.sysid for p in members)]
+        setting = self.setting(sorted(ids))
+        X = np.empty((len(ids), 2))
+        V = np.empty((len(ids), 2))
+        X[0] = own.pos[:2]
+        V[0] = own.vel[:2]
+        X[1:] = pos[:, :2]
+        V[1:] = vel[:, :2]
+        if members:
+            if len(set(ids)) == len(ids):
+                order = np.argsort(ids, kind="stable")
+            else:  # a sysid twice: each of its rows holds its last state
+                last = {s: i for i, s in enumerate(ids)}
+                order = np.array([last[s] for s in setting.members])
+            X, V = X[order], V[order]
         vl = self._virtual_leader(setting, X, V)
-        r, theta, _, _ = co.polar(X - vl.pos, V - vl.vel)
+        pol = co.polar(X - vl.pos, V - vl.vel)
         K = co.pattern_gains(setting.M, self.mission.gains.K_pattern)
-        U = co.potential(theta, setting.M, K)
+        p = co.order_parameters(pol[1], setting.M)
+        U = co.potential(pol[1], setting.M, K, p=p)
         U_star = co.pattern_minimum(setting.N, setting.M, K)
-        return _View(setting, X, V, vl, r, theta, U, U_star, setting.members.index(self.sysid))
+        return _View(setting, X, V, vl, pol, p, U, U_star, setting.members.index(self.sysid))
 
     def _criteria(self, now: float, v: _View, members: list[PeerState], events: list[str]) -> int:
         """Flags of this tick, and the transitions whose criteria hold."""
@@ -310,7 +365,7 @@ class PhaseManager:
     def _virtual_leader(self, s: Setting, X: np.ndarray, V: np.ndarray) -> guidance.VirtualLeader:
         m = self.mission
         if s.vl == "beacon":
-            return guidance.beacon(m.waiting.center.as_tuple())
+            return self._beacon
         pos, vel = co.centre_of_mass(X, V)
         g = m.gains
         if s.vl_motion == "circling":

@@ -54,6 +54,13 @@ class _Agent:
         return now >= self.boot and self.killed_at is None
 
 
+def _aged(cache: dict[int, PeerState], msg: tuple[float, PeerState], now: float) -> PeerState:
+    """The state of ``msg`` as received at ``now``, kept in ``cache`` for the other receivers."""
+    t_sent, s = msg
+    q = cache[id(msg)] = PeerState(s.sysid, s.kin, s.phase, s.epoch, s.flags, now - t_sent)
+    return q
+
+
 def team_mission(mission: Mission, n: int) -> Mission:
     """The mission for a team of n: its own sysids if it lists n, else sysids 1..n."""
     if n == mission.team.n:
@@ -91,8 +98,8 @@ class Simulation:
             self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot))
         self.kills = dict(cfg.kills)
         self.record = FlightRecord(m, cfg.n)
-        self._by_id = {a.sysid: a for a in self.agents}
-        self._bus: list[tuple[float, int, int, int, PeerState, float]] = []  # heap
+        # (delivery time, seq, sender, receivers' inboxes, (t_sent, state)), a heap
+        self._bus: list[tuple[float, int, int, list[dict], tuple[float, PeerState]]] = []
         self._seq = 0
         self.go_epoch: int | None = None
 
@@ -112,14 +119,17 @@ class Simulation:
                 a.ap.advance_to(now)
             self.record.truth(now, self.agents)
             self._deliver(now)
-            for a in self.agents:
-                if not a.alive(now):
-                    continue
+            # States are published with age 0: their age is the time since they were sent. A
+            # message reaches every receiver as the same object, so it is aged once per tick.
+            aged: dict[int, PeerState] = {}
+            get = aged.get
+            timeout = m.peers.timeout
+            alive = [a for a in self.agents if a.alive(now)]
+            for a in alive:
                 own = self._own(a, now)
-                # States are published with age 0: their age is the time since they were sent.
                 peers = [
-                    replace(s, age=now - t_sent) for (t_sent, s) in a.inbox.values()
-                    if now - t_sent <= m.peers.timeout
+                    get(id(msg)) or _aged(aged, msg, now) for msg in a.inbox.values()
+                    if now - msg[0] <= timeout
                 ]
                 tick = a.core.step(now, own, peers, a.pending_cmd)
                 a.pending_cmd = None
@@ -129,7 +139,7 @@ class Simulation:
                     if res != 0:
                         self.record.count(f"nack_{act.command}_{res}")
                 self.record.tick(now, a.sysid, own, tick)
-                self._publish(now, a, own, tick)
+                self._publish(now, a, own, tick, alive)
             if cfg.auto_go:
                 self._maybe_go(now)
             live = [a for a in self.agents if a.alive(now)]
@@ -160,29 +170,41 @@ class Simulation:
             position_valid=valid, flying=not st.on_ground,
         )
 
-    def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick) -> None:
+    def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick, alive: list[_Agent]) -> None:
+        """Put ``a``'s state on the bus to every other agent in ``alive`` (those alive now)."""
         d = tick.decision
-        st = PeerState(a.sysid, Kinematics(own.pos, own.vel), d.phase, d.epoch, d.flags, 0.0)
+        msg = (now, PeerState(a.sysid, Kinematics(own.pos, own.vel), d.phase, d.epoch, d.flags, 0.0))
         cfg = self.cfg
-        for b in self.agents:
-            if b is a or not b.alive(now):
-                continue
-            if cfg.loss > 0 and self.rng.random() < cfg.loss:
-                self.record.count("lost")
-                continue
-            delay = cfg.latency_ms / 1000.0
-            if cfg.jitter_ms > 0:
-                delay += self.rng.uniform(0.0, cfg.jitter_ms / 1000.0)
+        delay = cfg.latency_ms / 1000.0
+        others = [b for b in alive if b is not a]
+        # Receivers that share a delivery time share one bus entry (N entries per tick, not
+        # N²); the loss and jitter draws are the same, in the same order, as one per receiver.
+        if cfg.loss <= 0 and cfg.jitter_ms <= 0:
+            batch = [b.inbox for b in others]
+        else:
+            batch = []
+            for b in others:
+                if cfg.loss > 0 and self.rng.random() < cfg.loss:
+                    self.record.count("lost")
+                    continue
+                if cfg.jitter_ms > 0:
+                    self._seq += 1
+                    t_at = now + (delay + self.rng.uniform(0.0, cfg.jitter_ms / 1000.0))
+                    heapq.heappush(self._bus, (t_at, self._seq, a.sysid, (b.inbox,), msg))
+                else:
+                    batch.append(b.inbox)
+        if batch:
             self._seq += 1
-            heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, b.sysid, st, now))
+            heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, batch, msg))
 
     def _deliver(self, now: float) -> None:
         while self._bus and self._bus[0][0] <= now + 1e-9:
-            _, _, src, dst, st, t_sent = heapq.heappop(self._bus)
-            b = self._by_id[dst]
-            prev = b.inbox.get(src)
-            if prev is None or prev[0] < t_sent:  # the peer layer drops what is older (replay)
-                b.inbox[src] = (t_sent, st)
+            _, _, src, inboxes, msg = heapq.heappop(self._bus)
+            t_sent = msg[0]
+            for inbox in inboxes:
+                prev = inbox.get(src)
+                if prev is None or prev[0] < t_sent:  # the peer layer drops what is older (replay)
+                    inbox[src] = msg
 
     def _maybe_go(self, now: float) -> None:
         """The operator's `go`, given when every live member is ready (as `vl-gcs go` checks)."""

@@ -28,6 +28,7 @@ from onboard.coordination import (
     law14,
     law_flight,
     lyapunov,
+    order_parameters,
     pattern_gains,
     pattern_minimum,
     phase_spread,
@@ -139,6 +140,31 @@ def test_accelerations_match_the_printed_laws(seed):
                 X, V, X_vl, V_vl, A_vl, constraint=constraint, simplified=simplified, agents=sub, **kw
             )
             np.testing.assert_allclose(part, got[sub], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("N", [3, 10, 40, 100])
+def test_accelerations_with_shared_polar_state_and_order_parameters(N):
+    """The core hands `accelerations` the phase manager's polar state (2) and p_m: same result.
+
+    N = 40 and 100 also take the products path of the harmonics (M·N beyond the exponentials').
+    """
+    rng = np.random.default_rng(200 + N)
+    X, V, X_vl, V_vl, A_vl = random_team(rng, N)
+    M = N
+    kw = dict(M=M, K=pattern_gains(M), r0=rng.uniform(1, 10), omega0=rng.uniform(-1, 1), gains=random_gains(rng))
+    pol = polar(X - X_vl, V - V_vl)
+    p = order_parameters(pol[1], M)
+    for constraint in (None, (int(rng.integers(N)), float(rng.uniform(-3, 3)))):
+        for simplified in (False, True):
+            for agents in (None, [0], [N - 1, N // 2]):
+                ref = accelerations(X, V, X_vl, V_vl, A_vl, constraint=constraint, simplified=simplified,
+                                    agents=agents, **kw)
+                got = accelerations(X, V, X_vl, V_vl, A_vl, constraint=constraint, simplified=simplified,
+                                    agents=agents, polar_state=pol, p=p, **kw)
+                np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+                if agents is None:
+                    law = reference_law(X, V, X_vl, V_vl, A_vl, constraint=constraint, simplified=simplified, **kw)
+                    np.testing.assert_allclose(got, law, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("seed", range(6))

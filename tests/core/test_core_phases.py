@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from onboard.mission import load
@@ -88,3 +89,67 @@ def test_membership_follows_live_peers(mission):
                                                peer(mission, 3, 0.2, phase=3, epoch=1)])
     assert d.setting.r0 == pytest.approx(30.0 / (2 * math.sin(math.pi / 3)))
     assert d.setting.constraint == (1, pytest.approx(math.pi / 2))
+
+
+def test_decision_carries_the_team_the_controller_reuses(mission):
+    """Members in sysid order, each where its state's age carries it; the polar state, p_m and
+    live peers' positions the core reuses are exactly those of that team about that VL."""
+    from onboard import coordination as co
+    from onboard.phases import extrapolated
+
+    pm = in_phase1(mission, sysid=4)
+    own = on_circle(mission, 0.2)
+    peers = [peer(mission, 7, 0.5, age=0.3), peer(mission, 2, 2.0), peer(mission, 5, 4.0, age=0.0),
+             peer(mission, 9, 1.0, phase=0, age=0.2)]  # live, in take-off: not a member
+    d = pm.step(1.0, own, peers)
+    assert d.setting.members == (2, 4, 5, 7)
+    by_id = {p.sysid: p for p in peers}
+    want = [own.pos[:2] if s == 4 else extrapolated(by_id[s])[:2] for s in d.setting.members]
+    np.testing.assert_array_equal(d.team_pos, want)
+    np.testing.assert_array_equal(d.team_vel, [own.vel[:2] if s == 4 else by_id[s].kin.vel[:2]
+                                               for s in d.setting.members])
+    pol = co.polar(d.team_pos - d.vl.pos, d.team_vel - d.vl.vel)
+    for got, ref in zip(d.polar, pol, strict=True):
+        np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(d.order, co.order_parameters(pol[1], d.setting.M))
+    K = co.pattern_gains(d.setting.M, mission.gains.K_pattern)
+    assert d.potential == co.potential(pol[1], d.setting.M, K)
+    np.testing.assert_array_equal(d.peer_pos, [extrapolated(p) for p in peers])
+
+
+@pytest.mark.parametrize("n", [3, 100])
+def test_core_with_the_shared_values_equals_the_core_without(mission, n):
+    """AgentCore.step hands accelerations the Decision's polar state and p_m, and anti-collision
+    its peers' positions: the commands are those of recomputing them (a Decision without them)."""
+    from dataclasses import replace
+
+    from onboard.core import AgentCore, OwnState
+    from onboard.mission import Team
+
+    m = replace(mission, team=Team(mission.team.name, tuple(range(1, n + 1))))
+    th = np.sort(np.random.default_rng(n).uniform(0, 2 * math.pi, n))
+    cores = [AgentCore(m, 1), AgentCore(m, 1)]
+    bare = PhaseManager.step
+
+    def without(self, *a, **k):
+        return replace(bare(self, *a, **k), polar=None, order=None, peer_pos=None)
+
+    for c in cores:
+        c.manager.phase = Phase.WAIT
+    cores[1].manager.step = without.__get__(cores[1].manager)
+    alt = m.altitude_of(1)
+    avoided = 0
+    for i in range(30):
+        t, th0 = 0.1 * i, 0.025 * i
+        k = on_circle(m, th0, alt)
+        own = OwnState(t=t, pos=k.pos, vel=k.vel, airspeed=15.0, mode=15, armed=True)
+        # sysid 2 flies 6-15 m from us at our altitude, so that anti-collision acts.
+        near = PeerState(2, on_circle(m, th0 + 0.175 + 0.075 * math.cos(0.3 * i), alt), 1, 0, 0, 0.1)
+        peers = [near, *(peer(m, s + 1, th[s] + th0) for s in range(2, n))]
+        a, b = (c.step(t, own, peers) for c in cores)
+        assert a.decision.polar is not None and b.decision.polar is None
+        np.testing.assert_allclose(a.acc, b.acc, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(a.avoid, b.avoid)
+        assert a.command == b.command and a.actions == b.actions
+        avoided += bool(np.any(a.avoid))
+    assert avoided > 0

@@ -16,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from onboard.coordination import (
+    harmonics,
     order_parameters,
     pattern_gains,
     pattern_minimum,
@@ -237,3 +238,23 @@ def test_wrong_number_of_gains_is_refused():
         potential(np.zeros(4), 2, [1.0])
     with pytest.raises(ValueError):
         potential_gradient(np.zeros(4), 2, [1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("N,M", [(1, 1), (3, 3), (16, 16), (17, 16), (40, 40), (100, 100), (100, 1), (300, 300)])
+def test_harmonics_and_order_parameters_equal_the_exponentials(N, M):
+    """Both paths (exponentials for small M·N, products beyond) give exp(i·m·theta_j) and p_m."""
+    theta = np.random.default_rng(N * 1000 + M).uniform(-20.0, 20.0, N)
+    E = np.exp(1j * np.outer(np.arange(1, M + 1), theta))
+    np.testing.assert_allclose(harmonics(theta, M), E, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(order_parameters(theta, M), E.mean(axis=1), rtol=0, atol=1e-12)
+    K = pattern_gains(M)
+    p = order_parameters(theta, M)
+    assert potential(theta, M, K, p=p) == potential(theta, M, K)
+    assert potential(theta, M, K) == pytest.approx(potential_naive(theta, M, K), abs=1e-10 * N)
+
+
+def test_pattern_gains_are_a_fresh_array_each_call():
+    """The gains are cached, but a caller may still modify what it was given."""
+    K = pattern_gains(4, 2.0)
+    K[:] = 0.0
+    np.testing.assert_array_equal(pattern_gains(4, 2.0), [2.0, 2.0, 2.0, -2.0])
