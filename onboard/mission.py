@@ -170,7 +170,7 @@ class Transitions:
 
     radius_tol: float = 5.0  # |r - r0| of every member, m
     potential_eps: float = 0.015  # U - U* below this (GPS noise alone gives ~0.008 at r0 = 17 m)
-    dwell_s: float = 10.0  # criteria held this long
+    dwell_s: float = 20.0  # criteria held this long: longer than a trough of the splay's ~50 s damped swing
     sync_spread_deg: float = 12.0  # max phase distance from the team's mean in Phase 2
     xd_tol_deg: float = 10.0  # VL within this arc of X_d
     formation_tol: float = 2.0  # |r - r0| of every member before leaving at X_d, m (settled formation)

@@ -103,9 +103,13 @@ def test_abort_in_phase_3_returns_the_team_to_the_phase_1_splay(mission, tmp_pat
     # The splay re-forms on the waiting circle, judged from the truth: 120 deg apart, at R0.
     t, P = rec.positions()
     w = mission.waiting
-    ready_again = [r[0] for r in rec.ticks if r[0] > t_abort and r[2] == 1 and r[4] & 4]
-    assert ready_again, "the team never became ready again after the abort"
-    i = int(np.searchsorted(t, min(ready_again) + 10.0))
+    ready: dict[float, set[int]] = {}
+    for r in rec.ticks:
+        if r[0] > t_abort and r[2] == 1 and r[4] & 4:
+            ready.setdefault(r[0], set()).add(r[1])
+    all_ready = [tt for tt, who in sorted(ready.items()) if len(who) == 3]
+    assert all_ready, "the team never became ready again after the abort"
+    i = int(np.searchsorted(t, all_ready[0]))
     rel = P[i, :, :2] - np.array(w.center.as_tuple())
     radius = np.hypot(*rel.T)
     assert np.all(np.abs(radius - w.R0) <= 5.0)
