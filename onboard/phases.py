@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import IntEnum, IntFlag
+from enum import IntEnum
 from itertools import chain
 from operator import attrgetter
 
@@ -27,6 +27,7 @@ import numpy as np
 from onboard import coordination as co
 from onboard import guidance
 from onboard.mission import Mission
+from protocol.flags import WP_SHIFT, Flag
 
 
 class Phase(IntEnum):
@@ -37,20 +38,7 @@ class Phase(IntEnum):
     MISSION = 4
 
 
-class Flag(IntFlag):
-    """Bits of the published flags; bits 8-15 carry the route's waypoint index."""
-
-    ON_CIRCLE = 1  # own |r - r0| within the radius tolerance
-    PATTERN = 2  # the team's potential within epsilon of the pattern minimum U*
-    READY = 4  # Phase 1 criteria held for the dwell time: ready for `go`
-    SYNCED = 8  # Phase 2 criteria held
-    FORMED = 16  # Phase 3 formation held
-    COMPLETE = 32  # the route is flown
-    ALONE = 64  # no live peer
-    HOLD = 128  # the daemon holds (failsafe): not commanding
-
-
-WP_SHIFT = 8
+# The published flag bits live in the protocol, so that the GCS reads them without onboard.
 
 
 class CommandKind(IntEnum):
