@@ -29,6 +29,7 @@ import tomli_w
 
 from onboard.mission import MissionError, load
 from protocol.commander import Commander
+from protocol.flags import Flag
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
 from protocol.zconfig import DEFAULT_BASE_PORT, ZenohSettings, loopback_config_text, open_session
@@ -38,7 +39,7 @@ from sitl.report import record_from_logs
 
 HELP = "the whole mission with real processes: stub vehicles, N vl-onboard daemons, Zenoh, vl-gcs go"
 
-READY, COMPLETE = 4, 32  # state flag bits (onboard.phases.Flag)
+READY, COMPLETE = Flag.READY, Flag.COMPLETE
 TAIL_S = 10.0  # simulated seconds flown after the route is complete
 PR_SET_PDEATHSIG = 1
 
