@@ -198,7 +198,9 @@ def test_unsorted_ticks_with_gaps_and_a_torn_last_line_give_the_same_figures(run
         t_ref, d_ref = plots.distance_to_vl(data, s)
         t_got, d_got = plots.distance_to_vl(messy, s)
         np.testing.assert_array_equal(t_got, t_ref)
-        late = t_ref >= t4
+        # From phase 4 on; the last second is left out, where dropping the final ticks leaves
+        # nothing after the last truth samples to interpolate the VL to.
+        late = (t_ref >= t4) & (t_ref <= t_ref[-1] - 1.0)
         assert np.nanmax(np.abs(d_got[late] - d_ref[late])) < 0.5
     make_report(d)
     assert (d / POTENTIAL_PNG).read_bytes()[:8] == PNG_SIGNATURE

@@ -26,7 +26,9 @@ def test_mavsdk_discovers_vehicles_and_arms(swarm_factory) -> None:
         assert sorted(s.get_system_id() for s in systems) == list(range(1, n + 1))
         for s in systems:
             assert s.has_autopilot()
-            assert int(s.autopilot_type()) == 2  # ArduPilot
+            # A system can be discovered from another message before its heartbeat has told
+            # MAVSDK which autopilot it runs (seen on a loaded machine): wait for that heartbeat.
+            wait_until(lambda s=s: int(s.autopilot_type()) == 2, 10, "MAVSDK to see an ArduPilot heartbeat")
         s = next(s for s in systems if s.get_system_id() == 2)
         tel, act = Telemetry(s), Action(s)
         home = h.call(lambda: h.swarm.vehicle(2).ap.truth())
