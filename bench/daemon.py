@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -43,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 from protocol.keys import write_key_file  # noqa: E402
 from protocol.zconfig import loopback_config_text  # noqa: E402
 from sitl.mavlink_server import MSG_GLOBAL_POSITION_INT, Swarm, VehicleServer, start_in_thread  # noqa: E402
+from sitl.ports import free_ports  # noqa: E402
 
 MISSION = ROOT / "examples" / "paper.toml"
 GUIDED_CHANGE = (43000, 43001, 43002)
@@ -54,29 +54,6 @@ def cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def free_ports(k: int, step: int = 1) -> list[int]:
-    for _ in range(200):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        ports = [base + step * i for i in range(k)]
-        if ports[-1] > 65000:
-            continue
-        socks = []
-        try:
-            for p in ports:
-                t = socket.socket()
-                socks.append(t)
-                t.bind(("127.0.0.1", p))
-            return ports
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free ports")
 
 
 def instrument(v: VehicleServer, out: list[float]) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,33 +12,12 @@ from pathlib import Path
 
 import pytest
 
+from sitl.ports import free_ports
+
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def _free_block(k: int, step: int) -> int:
-    """A base port such that base + step·i is free for i < k."""
-    for _ in range(200):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + step * k > 65000:
-            continue
-        socks = []
-        try:
-            for i in range(k):
-                t = socket.socket()
-                socks.append(t)
-                t.bind(("127.0.0.1", base + step * i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free ports")
 
 
 def _children_of(out: Path) -> list[int]:
@@ -60,7 +38,7 @@ def _children_of(out: Path) -> list[int]:
 
 def _demo(out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "sitl.cli", "demo", "-n", "3", "--speedup", "10", "--out", str(out),
-            "--base-port", str(_free_block(3, 10)), "--zenoh-port", str(_free_block(4, 1)), *extra]
+            "--base-port", str(free_ports(3, 10)[0]), "--zenoh-port", str(free_ports(4)[0]), *extra]
 
 
 def test_demo_completes_under_a_hostile_peer(tmp_path: Path) -> None:

@@ -18,11 +18,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_onboard_integration import free_ports, wait_until
+from test_onboard_integration import wait_until
 
 from protocol.keys import write_key_file
 from sitl.autopilot import Mode
 from sitl.mavlink_server import Swarm, SwarmThread, start_in_thread
+from sitl.ports import free_ports
 
 pytestmark = pytest.mark.integration
 

@@ -21,13 +21,14 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from test_onboard_integration import free_ports, wait_until
+from test_onboard_integration import wait_until
 
 from protocol.keys import write_key_file
 from protocol.zconfig import loopback_config_text
 from sitl.autopilot import Mode
 from sitl.faults import FaultPlan
 from sitl.mavlink_server import Swarm, SwarmThread, start_in_thread
+from sitl.ports import free_ports
 
 pytestmark = pytest.mark.integration
 

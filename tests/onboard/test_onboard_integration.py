@@ -12,7 +12,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,6 +28,7 @@ from protocol.keys import write_key_file
 from protocol.messages import AckResult, CommandCode
 from protocol.zconfig import ZenohSettings, loopback_config_text, open_session
 from sitl.mavlink_server import Swarm, start_in_thread
+from sitl.ports import free_ports
 from sitl.truth import TruthRecorder
 
 pytestmark = pytest.mark.integration
@@ -37,30 +37,6 @@ ROOT = Path(__file__).resolve().parents[2]
 MISSION = ROOT / "examples" / "paper.toml"
 SPEEDUP = 10.0
 N = 3
-
-
-def free_ports(k: int, step: int = 1) -> list[int]:
-    """k free TCP ports spaced by ``step`` (the stub's vehicle i listens on base + 10·i)."""
-    for _ in range(200):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        ports = [base + step * i for i in range(k)]
-        if ports[-1] > 65000:
-            continue
-        try:
-            socks = []
-            for p in ports:
-                t = socket.socket()
-                socks.append(t)
-                t.bind(("127.0.0.1", p))
-            return ports
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free ports")
 
 
 def wait_until(cond: Callable[[], bool], timeout: float, what: str, check: Callable[[], None] = lambda: None) -> None:
