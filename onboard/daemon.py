@@ -33,7 +33,17 @@ from typing import Any
 
 import numpy as np
 
-from onboard.core import MODE_GUIDED, MODE_LOITER, MODE_RTL, AgentCore, MavCommand, OwnState, Tick, set_mode
+from onboard.core import (
+    CMD_DO_SET_MODE,
+    MODE_GUIDED,
+    MODE_LOITER,
+    MODE_RTL,
+    AgentCore,
+    MavCommand,
+    OwnState,
+    Tick,
+    set_mode,
+)
 from onboard.mavlink_link import STREAMS, LinkConfig, MavlinkLink
 from onboard.mission import Mission
 from onboard.peers import PeerLink, PeerLinkConfig, team_of
@@ -144,6 +154,7 @@ class Daemon:
         self._tick_writer: Any = None
         self._event_file: Any = None
         self._param_echo: dict[str, float] | None = None
+        self._mode_requested: int | None = None
 
     # ------------------------------------------------------------------ start-up
     def _start(self) -> None:
@@ -261,6 +272,11 @@ class Daemon:
         if mtype == "COMMAND_ACK" and msg.get_srcSystem() == self.sysid:
             if msg.result in (MAV_RESULT_ACCEPTED, MAV_RESULT_IN_PROGRESS):
                 self.stats.acks += 1
+                if msg.command == CMD_DO_SET_MODE and self._mode_requested is not None:
+                    # Heartbeats come at 1 Hz: take the accepted mode now, so that no GUIDED
+                    # setpoint follows our own switch to RTL or LOITER.
+                    self.fusion.mode = self._mode_requested
+                    self._mode_requested = None
             else:
                 self.stats.nacks += 1
                 self.stats.nacks_by_command[msg.command] = self.stats.nacks_by_command.get(msg.command, 0) + 1
@@ -375,6 +391,8 @@ class Daemon:
                    else CommandCode.ABORT)
 
     def _send(self, cmd: MavCommand) -> None:
+        if cmd.command == CMD_DO_SET_MODE:
+            self._mode_requested = int(cmd.params[1])
         if self.link.send_command(self.sysid, cmd):
             self.stats.commands += 1
 

@@ -54,7 +54,9 @@ class Flight:
         key = tmp / "swarm.key"
         write_key_file(key)
         conf = tmp / "zenoh.json5"
-        conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))
+        self.endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+        conf.write_text(loopback_config_text([self.endpoint], []))
+        self.key = key
         self.logs = tmp / "logs"
         self.out = tmp / "daemon.out"
         self.proc = subprocess.Popen(
@@ -194,3 +196,24 @@ def test_gps_fix_lost_hands_over_to_loiter(flight: Flight) -> None:
     f.wait(lambda: f.now >= t_loss + 15.0, 15.0, "the fix back and 5 s more")
     assert f.mode() == Mode.LOITER
     assert f.guided_commands() == cmds
+
+
+def test_gcs_abort_rtl_reaches_the_autopilot(flight: Flight) -> None:
+    """`vl-gcs abort --rtl`, a process, through the real peer layer: the daemon acks and flies RTL."""
+    f = flight
+    f.in_phase_1()
+    gcs_conf = f.tmp / "gcs.json5"
+    gcs_conf.write_text(loopback_config_text([], [f.endpoint]))
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs.cli", "--zenoh-config", str(gcs_conf), "--key-file", str(f.key),
+         "--swarm", "paper", "abort", "--rtl", "--timeout", "10"],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    f.wait(lambda: f.mode() == Mode.RTL, 3.0, "RTL after abort --rtl")
+    assert "operator abort_rtl epoch 1" in f.events()
+    # The daemon no longer flies it: RTL is the autopilot's, and no GUIDED setpoint follows.
+    cmds = f.guided_commands()
+    t = f.now
+    f.wait(lambda: f.now >= t + 5.0, 5.0, "5 s in RTL")
+    assert f.mode() == Mode.RTL and f.guided_commands() == cmds
