@@ -147,7 +147,6 @@ class Daemon:
         self._last_loiter_wall = -math.inf
         self._telemetry_lost = False
         self._alone = False
-        self._pending: OperatorCommand | None = None
         self._rtl_requested = False
         self._phases: list[list[float]] = []
         self._tick_file: Any = None
@@ -212,14 +211,15 @@ class Daemon:
         still climbing through each other's layers.
         """
         seen: dict[str, float] = {}
+        asked = -math.inf
 
         def echoed() -> bool:
-            if time.monotonic() - asked[0] > 1.0:
+            nonlocal asked
+            if time.monotonic() - asked > 1.0:  # PARAM_SET is not acked: resend until PARAM_VALUE echoes it
                 self.link.set_param(self.sysid, "TKOFF_ALT", layer)
-                asked[0] = time.monotonic()
+                asked = time.monotonic()
             return abs(seen.get("TKOFF_ALT", math.nan) - layer) < 0.01
 
-        asked = [-math.inf]
         self._param_echo = seen
         try:
             self._wait(echoed, min(deadline, time.monotonic() + 10.0), f"TKOFF_ALT = {layer:.0f} not confirmed")
