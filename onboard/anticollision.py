@@ -22,7 +22,7 @@ def avoidance_acceleration(own: ArrayLike, others: ArrayLike, radius: float, gai
     if Q.size == 0:
         return np.zeros(2)
     diff = p[None, :] - Q
-    d = np.maximum(np.linalg.norm(diff, axis=1), D_MIN)
+    d = np.maximum(np.sqrt(np.add.reduce(diff * diff, axis=1)), D_MIN)  # np.linalg.norm's sum, less its overhead
     active = d < radius
     if not np.any(active):
         return np.zeros(2)

@@ -250,19 +250,27 @@ def accelerations(
     Ek = harmonics(theta[idx], M)
     dU = -((Kv / m) @ (np.conj(p)[:, None] * Ek).imag)
 
-    r = r_all[idx]
-    rs = np.maximum(r, R_MIN)
-    th = theta[idx]
-    r_dot = r_dot_all[idx]
-    th_dot = theta_dot_all[idx]
     g = gains
+    if idx.size == 1:
+        # One agent (the core's case): the same formulas on floats, which are the same IEEE
+        # operations as numpy's (sin and cos included) at a tenth of the cost of 1-element arrays.
+        k = int(idx[0])
+        r, th, r_dot, th_dot = float(r_all[k]), float(theta[k]), float(r_dot_all[k]), float(theta_dot_all[k])
+        rs = max(r, R_MIN)
+        dU = float(dU[0])
+        cos, sin = math.cos, math.sin
+        speed = float(np.hypot(V[k, 0], V[k, 1])) if simplified else 0.0
+    else:
+        r, th, r_dot, th_dot = r_all[idx], theta[idx], r_dot_all[idx], theta_dot_all[idx]
+        rs = np.maximum(r, R_MIN)
+        cos, sin = np.cos, np.sin
+        speed = np.hypot(V[idx, 0], V[idx, 1]) if simplified else 0.0
     dth = th_dot - omega0
     if simplified:
-        speed = np.hypot(V[idx, 0], V[idx, 1])
         u_r = -g.K_r * (r - r0) - g.K_rdot * r_dot - speed * omega0
         u_th = -(g.K_theta * dU + g.K_thetadot * dth) / rs
     else:
-        u_r = -g.K_r * (r - r0) - g.K_rdot * r_dot - g.K_rtheta * r * dth**2 - r * th_dot**2
+        u_r = -g.K_r * (r - r0) - g.K_rdot * r_dot - g.K_rtheta * r * (dth * dth) - r * (th_dot * th_dot)
         u_th = (
             -(g.K_theta * dU + g.K_thetadot * dth) / rs
             - (1.0 - g.K_rtheta) * r_dot * dth
@@ -270,8 +278,9 @@ def accelerations(
         )
     if constraint is not None:
         j, theta_d = constraint
-        u_th = u_th - np.where(idx == j, g.K_thetad * np.sin(theta[j] - theta_d) / rs, 0.0)
-    c, s = np.cos(th), np.sin(th)
+        pull = g.K_thetad * np.sin(theta[j] - theta_d) / rs
+        u_th = u_th - (np.where(idx == j, pull, 0.0) if idx.size != 1 else (float(pull) if k == j else 0.0))
+    c, s = cos(th), sin(th)
     A = np.asarray(A_vl, dtype=float)
     out = np.empty((idx.size, 2))
     out[:, 0] = u_r * c - u_th * s + A[0]

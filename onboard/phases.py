@@ -20,7 +20,6 @@ import math
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 from itertools import chain
-from operator import attrgetter
 
 import numpy as np
 
@@ -51,6 +50,10 @@ class Flag(IntFlag):
 
 
 WP_SHIFT = 8
+# The flags as ints for the per-tick arithmetic: an IntFlag operation costs a microsecond.
+_ON_CIRCLE, _PATTERN, _READY, _SYNCED, _FORMED, _COMPLETE, _ALONE = (
+    int(f) for f in (Flag.ON_CIRCLE, Flag.PATTERN, Flag.READY, Flag.SYNCED, Flag.FORMED, Flag.COMPLETE, Flag.ALONE)
+)
 
 
 class CommandKind(IntEnum):
@@ -94,13 +97,51 @@ _NO_PEERS = np.zeros((0, 3))
 _NO_PEERS.setflags(write=False)
 
 
-def _peer_arrays(peers: list[PeerState]) -> tuple[np.ndarray, np.ndarray]:
-    """Every peer's extrapolated() position and its velocity at once: two (K, 3) arrays."""
-    n = len(peers)
-    P = np.fromiter(chain.from_iterable([p.kin.pos for p in peers]), float, 3 * n).reshape(n, 3)
-    W = np.fromiter(chain.from_iterable([p.kin.vel for p in peers]), float, 3 * n).reshape(n, 3)
-    age = np.fromiter([p.age for p in peers], float, n)
-    return P + W * age[:, None], W
+@dataclass(frozen=True, slots=True)
+class PeerColumns:
+    """A list of peer states as arrays, one row per state in the list's order."""
+
+    sysid: np.ndarray  # (K,) int
+    phase: np.ndarray  # (K,) int
+    epoch: np.ndarray  # (K,) int
+    flags: np.ndarray  # (K,) int
+    age: np.ndarray  # (K,) s
+    pos: np.ndarray  # (K, 3) extrapolated() positions
+    vel: np.ndarray  # (K, 3)
+
+    @staticmethod
+    def of(peers: list[PeerState]) -> PeerColumns:
+        n = len(peers)
+        ints = np.fromiter(chain.from_iterable([(p.sysid, p.phase, p.epoch, p.flags) for p in peers]),
+                           np.int64, 4 * n).reshape(n, 4).T
+        P = np.fromiter(chain.from_iterable([p.kin.pos for p in peers]), float, 3 * n).reshape(n, 3)
+        W = np.fromiter(chain.from_iterable([p.kin.vel for p in peers]), float, 3 * n).reshape(n, 3)
+        age = np.fromiter([p.age for p in peers], float, n)
+        return PeerColumns(ints[0], ints[1], ints[2], ints[3], age, P + W * age[:, None], W)
+
+
+class PeerTable(list):
+    """A list of PeerState that keeps its columns once built: treat it as immutable then.
+
+    The phase manager reads its peers as columns, so that a tick costs a few array operations
+    however many peers there are. A plain list is put into columns on every call; the lockstep
+    simulator hands one table to every agent whose inbox holds the same states, so that they
+    are put into columns once. A state of the reader's own sysid is ignored, as in live_peers.
+    """
+
+    __slots__ = ("_columns",)
+
+    def columns(self) -> PeerColumns:
+        try:
+            return self._columns
+        except AttributeError:
+            self._columns = PeerColumns.of(self)
+            return self._columns
+
+
+def peer_columns(peers: list[PeerState]) -> PeerColumns:
+    """The columns of ``peers``, those a PeerTable keeps if it is one."""
+    return peers.columns() if isinstance(peers, PeerTable) else PeerColumns.of(peers)
 
 
 def live_peers(peers: list[PeerState], sysid: int, timeout: float) -> list[PeerState]:
@@ -145,6 +186,20 @@ class Decision:
     polar: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     order: np.ndarray | None = None
     peer_pos: np.ndarray | None = None  # (K, 3) every live peer's position, extrapolated
+
+
+@dataclass(frozen=True, slots=True)
+class _Members:
+    """The live peers on the circle or beyond (Phase >= 1): what the team is made of."""
+
+    sysid: np.ndarray
+    phase: np.ndarray
+    epoch: np.ndarray
+    pos: np.ndarray  # (K, 3) where they are now
+    vel: np.ndarray  # (K, 3)
+
+
+_NO_MEMBERS = _Members(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), _NO_PEERS, _NO_PEERS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,6 +254,7 @@ class PhaseManager:
     # The nominal ground speed of Table I, set by the core for the wind (onboard/wind.py);
     # None: the mission's V0 = |omega0|·R0.
     ground_speed: float | None = None
+    _last_setting: tuple[tuple[int, float | None], Setting] | None = field(default=None, repr=False)
 
     def _V0(self) -> float:
         return self.mission.V0 if self.ground_speed is None else self.ground_speed
@@ -229,49 +285,54 @@ class PhaseManager:
     ) -> Decision:
         m = self.mission
         events: list[str] = []
-        live = live_peers(peers, self.sysid, m.peers.timeout)
+        c = peer_columns(peers)
+        live = np.flatnonzero((c.age <= m.peers.timeout) & (c.sysid != self.sysid))  # live_peers()
+        epoch, phase = c.epoch[live], c.phase[live]
 
         # 1. Operator command with a fresh epoch.
         if command is not None and command.epoch > self.epoch:
             self._new_epoch(command.epoch, command.kind, events, "operator")
-        # 2. A newer epoch seen in a peer's state: follow it as if commanded.
-        newest = max(live, key=attrgetter("epoch"), default=None)
-        if newest is not None and newest.epoch > self.epoch:
-            kind = CommandKind.GO if newest.phase >= Phase.TRANSITION else CommandKind.ABORT
-            self._new_epoch(newest.epoch, kind, events, f"peer {newest.sysid}")
+        # 2. A newer epoch seen in a peer's state: follow it as if commanded (the first such).
+        if live.size:
+            j = int(np.argmax(epoch))
+            if epoch[j] > self.epoch:
+                kind = CommandKind.GO if phase[j] >= Phase.TRANSITION else CommandKind.ABORT
+                self._new_epoch(int(epoch[j]), kind, events, f"peer {int(c.sysid[live[j]])}")
         # 3. Phase 0 ends by the autopilot's own procedure (the daemon says when).
         if self.phase == Phase.TAKEOFF and takeoff_done:
             self._enter(Phase.WAIT, events, "at WP0")
         # 4. A later phase of a peer in the same epoch is adopted (monotone, agreed).
         if self.phase >= Phase.WAIT:
-            same = [p for p in live if p.epoch == self.epoch]
-            ahead = max((p.phase for p in same), default=self.phase)
+            same = epoch == self.epoch
+            ahead = int(phase[same].max()) if same.any() else self.phase
             if ahead > self.phase:
                 self._enter(ahead, events, "adopted from a peer")
             if self.phase == Phase.MISSION:
-                wps = [p.flags >> WP_SHIFT for p in same if p.phase == Phase.MISSION]
-                self.wp_index = max([self.wp_index, *wps])
+                wps = c.flags[live[same & (phase == Phase.MISSION)]] >> WP_SHIFT
+                self.wp_index = max(self.wp_index, int(wps.max())) if wps.size else self.wp_index
 
         wait = int(Phase.WAIT)
         peer_pos = None
         if self.phase >= wait:
-            peer_pos, peer_vel = _peer_arrays(live)
-            sel = [i for i, p in enumerate(live) if p.phase >= wait]
-            members = [live[i] for i in sel]
-            mpos, mvel = (peer_pos[sel], peer_vel[sel]) if len(sel) < len(live) else (peer_pos, peer_vel)
+            peer_pos, peer_vel = c.pos[live], c.vel[live]
+            sel = phase >= wait
+            if sel.all():
+                members = _Members(c.sysid[live], phase, epoch, peer_pos, peer_vel)
+            else:
+                members = _Members(c.sysid[live[sel]], phase[sel], epoch[sel], peer_pos[sel], peer_vel[sel])
         else:
-            members, mpos, mvel = [], _NO_PEERS, _NO_PEERS
+            members = _NO_MEMBERS
         entered = self.phase
-        v = self._view(own, members, mpos, mvel)
+        v = self._view(own, members)
         # No criterion applies in Phase 0, and entering Phase 1 restarts the filters.
         flags = self._criteria(now, v, members, events) if self.phase >= wait else 0
         if self.phase != entered:  # a transition in this tick: Table I of the new phase
-            v = self._view(own, members, mpos, mvel)
-            flags = (flags & (Flag.READY | Flag.SYNCED | Flag.FORMED)) | self._criteria(
+            v = self._view(own, members)
+            flags = (flags & (_READY | _SYNCED | _FORMED)) | self._criteria(
                 now, v, members, events
             )
-        if self.phase >= Phase.WAIT and not members:
-            flags |= Flag.ALONE
+        if self.phase >= Phase.WAIT and not members.sysid.size:
+            flags |= _ALONE
         flags |= min(self.wp_index, 255) << WP_SHIFT
         return Decision(
             phase=self.phase, epoch=self.epoch, flags=int(flags), wp_index=self.wp_index,
@@ -280,21 +341,24 @@ class PhaseManager:
             peer_pos=peer_pos,
         )
 
-    def _view(self, own: Kinematics, members: list[PeerState], pos: np.ndarray, vel: np.ndarray) -> _View:
-        """The team in sysid order; ``pos``, ``vel`` (K, 3): where ``members`` are now, how fast."""
-        ids = [self.sysid, *(p.sysid for p in members)]
-        setting = self.setting(sorted(ids))
-        X = np.empty((len(ids), 2))
-        V = np.empty((len(ids), 2))
+    def _view(self, own: Kinematics, members: _Members) -> _View:
+        """The team in sysid order: this agent and ``members``, where they are now, how fast."""
+        n = members.sysid.size + 1
+        ids = np.empty(n, dtype=np.int64)
+        ids[0] = self.sysid
+        ids[1:] = members.sysid
+        order = np.argsort(ids, kind="stable")
+        ranked = ids[order].tolist()
+        setting = self._setting_of(ranked)
+        X = np.empty((n, 2))
+        V = np.empty((n, 2))
         X[0] = own.pos[:2]
         V[0] = own.vel[:2]
-        X[1:] = pos[:, :2]
-        V[1:] = vel[:, :2]
-        if members:
-            if len(set(ids)) == len(ids):
-                order = np.argsort(ids, kind="stable")
-            else:  # a sysid twice: each of its rows holds its last state
-                last = {s: i for i, s in enumerate(ids)}
+        X[1:] = members.pos[:, :2]
+        V[1:] = members.vel[:, :2]
+        if n > 1:
+            if len(set(ranked)) < n:  # a sysid twice: each of its rows holds its last state
+                last = {s: i for i, s in enumerate(ids.tolist())}
                 order = np.array([last[s] for s in setting.members])
             X, V = X[order], V[order]
         vl = self._virtual_leader(setting, X, V)
@@ -305,43 +369,60 @@ class PhaseManager:
         U_star = co.pattern_minimum(setting.N, setting.M, K)
         return _View(setting, X, V, vl, pol, p, U, U_star, setting.members.index(self.sysid))
 
-    def _criteria(self, now: float, v: _View, members: list[PeerState], events: list[str]) -> int:
+    def _setting_of(self, members: list[int]) -> Setting:
+        """setting(members), the last one again while neither the team nor Table I changed."""
+        key = (self.phase, self.ground_speed)
+        last = self._last_setting
+        if last is not None and last[0] == key and last[1].members == tuple(members):
+            return last[1]
+        s = self.setting(members)
+        self._last_setting = (key, s)
+        return s
+
+    def _criteria(self, now: float, v: _View, members: _Members, events: list[str]) -> int:
         """Flags of this tick, and the transitions whose criteria hold."""
         m = self.mission
         t = m.transitions
         r, theta, k, setting = v.r, v.theta, v.k, v.setting
         tm = self._timers
-        f = tm.smooth(
-            now, t.filter_s, own_r=abs(float(r[k]) - setting.r0), dU=v.U - v.U_star,
-            max_r=float(np.max(np.abs(r - setting.r0))), spread=co.phase_spread(theta),
-        )
+        # Only the signals this phase judges: each is filtered on its own, and a phase change
+        # restarts the filters, so those left out are not missed.
+        signals = {"own_r": abs(float(r[k]) - setting.r0), "dU": v.U - v.U_star}
+        if self.phase >= Phase.TRANSITION:
+            signals["max_r"] = float(np.max(np.abs(r - setting.r0)))
+        if self.phase == Phase.TRANSITION:
+            signals["spread"] = co.phase_spread(theta)
+        f = tm.smooth(now, t.filter_s, **signals)
         flags = 0
         if self.phase >= Phase.WAIT:
             if f["own_r"] <= t.radius_tol:
-                flags |= Flag.ON_CIRCLE
+                flags |= _ON_CIRCLE
             if f["dU"] <= t.potential_eps:
-                flags |= Flag.PATTERN
-        behind = any(p.phase < self.phase for p in members if p.epoch == self.epoch)
+                flags |= _PATTERN
+
+        def behind() -> bool:
+            return bool(np.any((members.phase < self.phase) & (members.epoch == self.epoch)))
+
         if self.phase == Phase.WAIT:
-            ok = bool(flags & Flag.ON_CIRCLE and flags & Flag.PATTERN)
+            ok = bool(flags & _ON_CIRCLE and flags & _PATTERN)
             tm.ready_since = _held(tm.ready_since, ok, now)
             if ok and now - tm.ready_since >= t.dwell_s:
-                flags |= Flag.READY
+                flags |= _READY
         elif self.phase == Phase.TRANSITION:
             ok = f["max_r"] <= t.radius_tol and f["spread"] <= math.radians(t.sync_spread_deg)
             tm.synced_since = _held(tm.synced_since, ok, now)
             if ok and now - tm.synced_since >= t.dwell_s:
-                flags |= Flag.SYNCED
-                if not behind:
+                flags |= _SYNCED
+                if not behind():
                     self._enter(Phase.FORMATION, events, "synchronized")
         elif self.phase == Phase.FORMATION:
-            ok = bool(f["max_r"] <= t.formation_tol and flags & Flag.PATTERN)
+            ok = bool(f["max_r"] <= t.formation_tol and flags & _PATTERN)
             tm.formed_since = _held(tm.formed_since, ok, now)
             if ok and now - tm.formed_since >= t.dwell_s:
-                flags |= Flag.FORMED
+                flags |= _FORMED
                 arc = guidance.arc_to(m.waiting.center.as_tuple(), v.vl.pos, self._x_d,
                                       m.waiting.direction)
-                if min(arc, 2 * math.pi - arc) <= math.radians(t.xd_tol_deg) and not behind:
+                if min(arc, 2 * math.pi - arc) <= math.radians(t.xd_tol_deg) and not behind():
                     self._enter(Phase.MISSION, events, "formation at X_d")
         elif self.phase == Phase.MISSION:
             wps = [w.as_tuple() for w in m.route.waypoints]
@@ -350,9 +431,9 @@ class PhaseManager:
                 events.append(f"waypoint {prog.index} reached")
             self.wp_index = prog.index
             if prog.done:
-                flags |= Flag.COMPLETE
+                flags |= _COMPLETE
             if f["max_r"] <= t.formation_tol:
-                flags |= Flag.FORMED
+                flags |= _FORMED
         return flags
 
     def setting(self, members: list[int]) -> Setting:

@@ -593,7 +593,8 @@ class Autopilot:
         self.now += dt
         if not self.home_set and self.position_valid():
             self._set_home_here()
-        self._check_failsafe()
+        if not self.failsafe and self._gcs_last_seen is not None:  # else it cannot fire
+            self._check_failsafe()
         self._guidance(dt)
         self.model.step(dt)
         if self.now >= self._next_gps_epoch:  # 10 Hz GPS: a new noise draw per fix
@@ -637,7 +638,7 @@ class Autopilot:
         """Bank command to turn onto ``course_des`` (rad), first order with ~2.5 s."""
         st = self.model.state
         cur = self.model.course if use_cog else st.heading
-        err = _wrap_pi(course_des - cur)
+        err = (course_des - cur + math.pi) % _TWO_PI - math.pi  # _wrap_pi
         rate = ff_rate + err / 2.5
         v = max(st.airspeed, 1.0)
         bank = math.atan(v * rate / G)
@@ -660,17 +661,19 @@ class Autopilot:
         return self._turn_to(course_des, True, bank_max, ff)
 
     def _guidance(self, dt: float) -> None:
-        st, cmd = self.model.state, self.model.cmd
-        bank_max = self.model.params.bank_max
+        model = self.model
+        st, cmd = model.state, model.cmd
+        bank_max = model.params.bank_max
         # Speed target, with the GUIDED_CHANGE_SPEED slew.
-        if self._ov_speed is not None and self._ov_speed_target is not None:
+        ov_speed = self._ov_speed
+        if ov_speed is not None and self._ov_speed_target is not None:
             if self._ov_speed_accel > 0.0:
                 step = self._ov_speed_accel * dt
-                d = self._ov_speed_target - self._ov_speed
-                self._ov_speed += max(-step, min(step, d))
+                d = self._ov_speed_target - ov_speed
+                self._ov_speed = ov_speed = ov_speed + max(-step, min(step, d))
             else:
-                self._ov_speed = self._ov_speed_target
-        cmd.airspeed = self._current_speed_target()
+                self._ov_speed = ov_speed = self._ov_speed_target
+        cmd.airspeed = ov_speed if ov_speed is not None else self._cruise
         alt_target = self._target_alt
         if not self.armed:
             cmd.throttle = False

@@ -27,7 +27,7 @@ import pymap3d
 G = 9.80665  # m/s², standard gravity
 
 
-@dataclass
+@dataclass(slots=True)
 class ModelParams:
     """Envelope and response times of the airframe (SI units, angles in radians)."""
 
@@ -42,7 +42,7 @@ class ModelParams:
     takeoff_accel: float = 3.0  # m/s², ground roll acceleration
 
 
-@dataclass
+@dataclass(slots=True)
 class ModelState:
     """True state of the aircraft."""
 
@@ -56,7 +56,7 @@ class ModelState:
     on_ground: bool = True
 
 
-@dataclass
+@dataclass(slots=True)
 class ModelCommand:
     """What the autopilot asks of the airframe at this instant."""
 
@@ -99,29 +99,38 @@ class FixedWingModel:
         if s.on_ground:
             self._step_ground(dt)
             return
+        # The lockstep simulator steps 5 times per tick and aircraft: the state is worked on in
+        # locals, by the very expressions of the model, and written back once.
+        v_min, v_max, climb_max, sink_max = p.airspeed_min, p.airspeed_max, p.climb_max, p.sink_max
+        throttle = c.throttle
         # Airspeed: first-order towards the clamped command. Exact discretisation so that
         # large steps (the lockstep simulator) stay stable.
-        v_cmd = min(max(c.airspeed, p.airspeed_min), p.airspeed_max) if c.throttle else p.airspeed_min
+        v_cmd = min(max(c.airspeed, v_min), v_max) if throttle else v_min
         a = 1.0 - math.exp(-dt / p.airspeed_tau)
-        s.airspeed += (v_cmd - s.airspeed) * a
-        s.airspeed = min(max(s.airspeed, p.airspeed_min), p.airspeed_max)
+        v = s.airspeed
+        v += (v_cmd - v) * a
+        v = min(max(v, v_min), v_max)
         # Bank: rate-limited towards the clamped command.
-        b_cmd = min(max(c.bank, -p.bank_max), p.bank_max)
-        db = b_cmd - s.bank
+        bank_max = p.bank_max
+        b_cmd = min(max(c.bank, -bank_max), bank_max)
+        bank = s.bank
+        db = b_cmd - bank
         max_db = p.bank_rate_max * dt
-        s.bank += min(max(db, -max_db), max_db)
+        bank += min(max(db, -max_db), max_db)
         # Vertical speed: lag then clamp; without throttle the aircraft glides down.
-        vz_cmd = min(max(c.climb_rate, -p.sink_max), p.climb_max) if c.throttle else -p.sink_max
-        s.vz_up += (vz_cmd - s.vz_up) * (1.0 - math.exp(-dt / p.climb_tau))
-        s.vz_up = min(max(s.vz_up, -p.sink_max), p.climb_max)
+        vz_cmd = min(max(c.climb_rate, -sink_max), climb_max) if throttle else -sink_max
+        vz = s.vz_up
+        vz += (vz_cmd - vz) * (1.0 - math.exp(-dt / p.climb_tau))
+        vz = min(max(vz, -sink_max), climb_max)
         # Coordinated turn: psi_dot = g tan(phi) / V.
-        s.heading = (s.heading + G * math.tan(s.bank) / s.airspeed * dt) % (2.0 * math.pi)
+        heading = (s.heading + G * math.tan(bank) / v * dt) % (2.0 * math.pi)
         # Horizontal airspeed is V cos(gamma); ground velocity adds the wind.
-        v_h = math.sqrt(max(s.airspeed**2 - s.vz_up**2, 0.0))
-        s.north += (v_h * math.cos(s.heading) + self.wind_north) * dt
-        s.east += (v_h * math.sin(s.heading) + self.wind_east) * dt
-        s.alt += s.vz_up * dt
-        if s.alt <= self.home_alt:  # touched the ground (crash or glide to the ground)
+        v_h = math.sqrt(max(v**2 - vz**2, 0.0))
+        s.north += (v_h * math.cos(heading) + self.wind_north) * dt
+        s.east += (v_h * math.sin(heading) + self.wind_east) * dt
+        alt = s.alt + vz * dt
+        s.airspeed, s.bank, s.vz_up, s.heading, s.alt = v, bank, vz, heading, alt
+        if alt <= self.home_alt:  # touched the ground (crash or glide to the ground)
             s.alt = self.home_alt
             s.on_ground = True
             s.airspeed = 0.0

@@ -15,7 +15,7 @@ import numpy as np
 
 from onboard.core import AgentCore, OwnState, Tick
 from onboard.mission import Mission, Team
-from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
+from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from sitl.autopilot import Autopilot
 from sitl.model import wind_components
 from sitl.report import FlightRecord
@@ -40,19 +40,40 @@ class SimConfig:
     tail_s: float = 10.0  # flown after the route is complete
 
 
+@dataclass(eq=False)
+class _Inbox:
+    """The inbox of every agent in ``readers``, which have all received the same messages.
+
+    Each reader's own inbox is ``msgs`` without its own sysid: under it are what the other
+    readers received from it, which its core ignores as it ignores its own state. A delivery to
+    only some of the readers splits them into two inboxes. Without loss or jitter every live
+    agent receives every message at once, and all of them read one inbox.
+    """
+
+    readers: frozenset[int]
+    msgs: dict[int, tuple[float, PeerState]] = field(default_factory=dict)  # sender -> (t_sent, state)
+    # (a receiver set, whether all the readers are in it): the last one asked, to ask it once.
+    fits: tuple[frozenset[int] | None, bool] = (None, False)
+
+
 @dataclass
 class _Agent:
     sysid: int
     ap: Autopilot
     core: AgentCore
     boot: float
+    box: _Inbox
     killed_at: float | None = None
-    inbox: dict[int, tuple[float, PeerState]] = field(default_factory=dict)  # sender -> (t_sent, state)
     last: Tick | None = None
     pending_cmd: OperatorCommand | None = None
 
     def alive(self, now: float) -> bool:
         return now >= self.boot and self.killed_at is None
+
+    @property
+    def inbox(self) -> dict[int, tuple[float, PeerState]]:
+        """What this agent has received: sender -> (t_sent, state)."""
+        return {s: msg for s, msg in self.box.msgs.items() if s != self.sysid}
 
 
 def _aged(cache: dict[int, PeerState], msg: tuple[float, PeerState], now: float) -> PeerState:
@@ -80,6 +101,8 @@ class Simulation:
         wind_ne = wind_components(*cfg.wind) if cfg.wind[0] else (0.0, 0.0)
         joins = dict(cfg.joins)
         self.agents: list[_Agent] = []
+        box = _Inbox(frozenset(m.team.sysids))
+        self._boxes = [box]
         wp0 = m.waiting.wp0
         for i, sysid in enumerate(m.team.sysids):
             boot = joins.get(sysid, 0.0)
@@ -96,11 +119,13 @@ class Simulation:
                     "AIRSPEED_CRUISE": m.V0,
                 },
             )
-            self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot))
+            self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot, box))
+        self._by_sysid = {a.sysid: a for a in self.agents}
+        self._alive_ids: frozenset[int] = frozenset()
         self.kills = dict(cfg.kills)
         self.record = FlightRecord(m, cfg.n)
-        # (delivery time, seq, sender, receivers' inboxes, (t_sent, state)), a heap
-        self._bus: list[tuple[float, int, int, list[dict], tuple[float, PeerState]]] = []
+        # (delivery time, seq, sender, receivers' sysids, (t_sent, state)), a heap
+        self._bus: list[tuple[float, int, int, frozenset[int], tuple[float, PeerState]]] = []
         self._seq = 0
         self.go_epoch: int | None = None
         self._abort_due: float | None = None
@@ -123,17 +148,24 @@ class Simulation:
             self.record.truth(now, self.agents)
             self._deliver(now)
             # States are published with age 0: their age is the time since they were sent. A
-            # message reaches every receiver as the same object, so it is aged once per tick.
+            # message reaches every receiver as the same object, so it is aged once per tick, and
+            # the agents reading one inbox are handed one list of states.
             aged: dict[int, PeerState] = {}
             get = aged.get
             timeout = m.peers.timeout
+            tables: dict[int, PeerTable] = {}
             alive = [a for a in self.agents if a.alive(now)]
+            ids = frozenset(a.sysid for a in alive)
+            if ids != self._alive_ids:
+                self._alive_ids = ids  # the same set object while nobody joins or leaves
             for a in alive:
                 own = self._own(a, now)
-                peers = [
-                    get(id(msg)) or _aged(aged, msg, now) for msg in a.inbox.values()
-                    if now - msg[0] <= timeout
-                ]
+                peers = tables.get(id(a.box))
+                if peers is None:
+                    peers = tables[id(a.box)] = PeerTable(
+                        get(id(msg)) or _aged(aged, msg, now) for msg in a.box.msgs.values()
+                        if now - msg[0] <= timeout
+                    )
                 tick = a.core.step(now, own, peers, a.pending_cmd)
                 a.pending_cmd = None
                 a.last = tick
@@ -181,35 +213,63 @@ class Simulation:
         msg = (now, PeerState(a.sysid, Kinematics(own.pos, own.vel), d.phase, d.epoch, d.flags, 0.0))
         cfg = self.cfg
         delay = cfg.latency_ms / 1000.0
-        others = [b for b in alive if b is not a]
         # Receivers that share a delivery time share one bus entry (N entries per tick, not
         # N²); the loss and jitter draws are the same, in the same order, as one per receiver.
         if cfg.loss <= 0 and cfg.jitter_ms <= 0:
-            batch = [b.inbox for b in others]
-        else:
-            batch = []
-            for b in others:
-                if cfg.loss > 0 and self.rng.random() < cfg.loss:
-                    self.record.count("lost")
-                    continue
-                if cfg.jitter_ms > 0:
-                    self._seq += 1
-                    t_at = now + (delay + self.rng.uniform(0.0, cfg.jitter_ms / 1000.0))
-                    heapq.heappush(self._bus, (t_at, self._seq, a.sysid, (b.inbox,), msg))
-                else:
-                    batch.append(b.inbox)
+            # Every live agent, the sender too: its own state lands under its own sysid.
+            self._seq += 1
+            heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, self._alive_ids, msg))
+            return
+        batch = []
+        for b in alive:
+            if b is a:
+                continue
+            if cfg.loss > 0 and self.rng.random() < cfg.loss:
+                self.record.count("lost")
+                continue
+            if cfg.jitter_ms > 0:
+                self._seq += 1
+                t_at = now + (delay + self.rng.uniform(0.0, cfg.jitter_ms / 1000.0))
+                heapq.heappush(self._bus, (t_at, self._seq, a.sysid, frozenset((b.sysid,)), msg))
+            else:
+                batch.append(b.sysid)
         if batch:
             self._seq += 1
-            heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, batch, msg))
+            heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, frozenset(batch), msg))
 
     def _deliver(self, now: float) -> None:
-        while self._bus and self._bus[0][0] <= now + 1e-9:
-            _, _, src, inboxes, msg = heapq.heappop(self._bus)
+        bus = self._bus
+        while bus and bus[0][0] <= now + 1e-9:
+            _, _, src, receivers, msg = heapq.heappop(bus)
             t_sent = msg[0]
-            for inbox in inboxes:
-                prev = inbox.get(src)
+            if len(receivers) < len(self._boxes):
+                boxes = list({id(b): b for b in (self._by_sysid[r].box for r in receivers)}.values())
+            else:
+                boxes = list(self._boxes)
+            for box in boxes:
+                if box.fits[0] is receivers:
+                    whole = box.fits[1]
+                else:
+                    whole = box.readers <= receivers
+                    box.fits = (receivers, whole)
+                if not whole:
+                    if box.readers.isdisjoint(receivers):
+                        continue
+                    box = self._split(box, box.readers & receivers)
+                    box.fits = (receivers, True)
+                prev = box.msgs.get(src)
                 if prev is None or prev[0] < t_sent:  # the peer layer drops what is older (replay)
-                    inbox[src] = msg
+                    box.msgs[src] = msg
+
+    def _split(self, box: _Inbox, part: frozenset[int]) -> _Inbox:
+        """Give the readers ``part`` of ``box`` an inbox of their own, as it is now."""
+        new = _Inbox(part, dict(box.msgs))
+        box.readers = box.readers - part
+        box.fits = (None, False)
+        for r in part:
+            self._by_sysid[r].box = new
+        self._boxes.append(new)
+        return new
 
     def _maybe_go(self, now: float) -> None:
         """The operator's `go`, given when every live member is ready (as `vl-gcs go` checks)."""
