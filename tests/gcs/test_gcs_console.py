@@ -287,8 +287,11 @@ def test_go_accepted_when_all_ready(team: Swarm, tmp_path: Path, key_file: Path,
         assert f"sysid {k}: ACCEPTED" in out
         cmds = a.link.take_commands()
         assert [c.code for c in cmds] == [CommandCode.GO], k
+        # Accepted at all proves the command was stamped in the swarm's time: the agents' clock runs
+        # 10x and 1000 s ahead of the wall clock, so a wall-clock stamp would be refused as stale.
+        # (Their stale/future counters are not asserted: they also count the other fake agents'
+        # states, which a loaded machine may deliver more than 100 ms of wall time late.)
         assert cmds[0].epoch > max(4, before[k]) and cmds[0].sender == 255
-        assert a.link.counters()["stale"] == 0 and a.link.counters()["future"] == 0  # stamped in swarm time
 
 
 def test_go_with_an_agent_that_never_acks(team: Swarm, tmp_path: Path, key_file: Path,
