@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import tomli_w
@@ -129,8 +130,6 @@ class Demo:
             shutil.rmtree(self.out)
         self.logs.mkdir(parents=True)
         # The team of n: the mission file the daemons read, with sysids 1..n.
-        import tomllib
-
         doc = tomllib.loads(mission_path.read_text())
         doc.setdefault("team", {})["sysids"] = list(range(1, n + 1))
         mfile = self.out / "mission.toml"
