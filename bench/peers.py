@@ -24,7 +24,6 @@ import argparse
 import multiprocessing as mp
 import os
 import resource
-import socket
 import sys
 import threading
 import time
@@ -34,12 +33,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 KEY = bytes(range(7, 39))
 SWARM = "bench"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cpu() -> float:
@@ -164,16 +157,17 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from protocol.zconfig import ZenohSettings, open_session
+    from sitl.ports import free_ports
 
     n = args.agents
     router = None
     if args.topology == "router":
-        rport = _free_port()
+        rport = free_ports(1)[0]
         ep = f"tcp/127.0.0.1:{rport}"
         router = open_session(ZenohSettings(mode="router", listen=(ep,)))
         settings_of = {k: ZenohSettings(mode="client", connect=(ep,)) for k in range(1, n + 1)}
     else:
-        ports = {k: _free_port() for k in range(1, n + 1)}
+        ports = {k: free_ports(1)[0] for k in range(1, n + 1)}
         first = f"tcp/127.0.0.1:{ports[1]}"
         settings_of = {
             k: ZenohSettings(listen=(f"tcp/127.0.0.1:{ports[k]}",),

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any, Final, NoReturn
 
 from protocol import keyspace
+from protocol.cliargs import OneLineParser, positive, sysid
 from protocol.commander import DEFAULT_OPERATOR_ID, Commander, CommandResult
 from protocol.errors import REASONS, ProtocolError
 from protocol.flags import Flag, condition_bits, waypoint_index
@@ -47,13 +48,6 @@ MODES: Final[dict[int, str]] = {
     0: "MANUAL", 1: "CIRCLE", 5: "FBWA", 10: "AUTO", 11: "RTL", 12: "LOITER", 13: "TAKEOFF", 15: "GUIDED",
 }  # fmt: skip
 GUIDED: Final[int] = 15
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """ArgumentParser whose errors are one line on stderr and exit status 2 (as ``vl-sitl``)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 @dataclass(frozen=True)
@@ -312,24 +306,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------- parsing
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
-
-
-def _sysid(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= v <= 255:
-        raise argparse.ArgumentTypeError(f"must be in 1..255, got {v}")
-    return v
+def _command_options(p: argparse.ArgumentParser) -> None:
+    """What every command that is sent and acked takes: how long to listen first, and to wait."""
+    p.add_argument("--timeout", type=positive, default=5.0, metavar="S", help="wait S s for the acks (default 5)")
+    p.add_argument("--wait", type=positive, default=DEFAULT_WAIT_S, metavar="S",
+                   help="listen up to S s for the members first (default 3)")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -340,32 +321,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-file", metavar="F", help="the swarm key (default: $VLSWARM_KEY)")
     p.add_argument("--insecure", action="store_true", help="no key: use the public development key")
     p.add_argument("--swarm", default=DEFAULT_SWARM, help=f"swarm name (default {DEFAULT_SWARM})")
-    p.add_argument("--operator-id", type=_sysid, default=DEFAULT_OPERATOR_ID, metavar="ID",
+    p.add_argument("--operator-id", type=sysid, default=DEFAULT_OPERATOR_ID, metavar="ID",
                    help=f"our sender id in commands (default {DEFAULT_OPERATOR_ID})")  # fmt: skip
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
 
     s = sub.add_parser("status", help="print the swarm's table once")
-    s.add_argument("--wait", type=_positive, default=DEFAULT_WAIT_S, metavar="S",
+    s.add_argument("--wait", type=positive, default=DEFAULT_WAIT_S, metavar="S",
                    help="listen up to S seconds for every member (default 3)")  # fmt: skip
     s.set_defaults(_main=cmd_status)
 
     w = sub.add_parser("watch", help="the table, live, until Ctrl-C")
-    w.add_argument("--period", type=_positive, default=0.5, metavar="S", help=argparse.SUPPRESS)
+    w.add_argument("--period", type=positive, default=0.5, metavar="S", help=argparse.SUPPRESS)
     w.set_defaults(_main=cmd_watch)
 
     g = sub.add_parser("go", help="start phase 2 (transition) once every member is ready")
     g.add_argument("--force", action="store_true", help="send even if some member is not ready")
-    g.add_argument("--timeout", type=_positive, default=5.0, metavar="S", help="wait S s for the acks (default 5)")
-    g.add_argument("--wait", type=_positive, default=DEFAULT_WAIT_S, metavar="S",
-                   help="listen up to S s for the members first (default 3)")  # fmt: skip
+    _command_options(g)
     g.set_defaults(_main=cmd_go)
 
     a = sub.add_parser("abort", help="back to the waiting circle (phase 1), or --rtl")
     a.add_argument("--rtl", action="store_true", help="every aircraft returns to launch")
-    a.add_argument("--timeout", type=_positive, default=5.0, metavar="S", help="wait S s for the acks (default 5)")
-    a.add_argument("--wait", type=_positive, default=DEFAULT_WAIT_S, metavar="S",
-                   help="listen up to S s for the members first (default 3)")  # fmt: skip
+    _command_options(a)
     a.set_defaults(_main=cmd_abort)
 
     # The report's own parser is built by gcs.report, only when asked for: take its words raw

@@ -79,13 +79,17 @@ class RunData:
 
 
 # ---------------------------------------------------------------------------------- reading
-def _read_json(path: Path) -> dict[str, Any]:
+def _read_text(path: Path) -> str:
     try:
-        text = path.read_text()
+        return path.read_text()
     except FileNotFoundError:
         raise ReportError(f"{path}: missing") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ReportError(f"{path}: cannot read: {e}") from None
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    text = _read_text(path)
     try:
         rep = json.loads(text)
     except json.JSONDecodeError as e:
@@ -101,12 +105,7 @@ def _read_csv(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
     Rows of the wrong width are dropped: a daemon killed mid-write leaves a short last line, and
     losing that one row is better than refusing the whole log.
     """
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ReportError(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ReportError(f"{path}: cannot read: {e}") from None
+    text = _read_text(path)
     lines = text.splitlines()
     if not lines or not lines[0].strip():
         raise ReportError(f"{path}: empty, expected a header line {','.join(required)}")

@@ -22,7 +22,6 @@ re-entrant :class:`threading.Condition`, which :meth:`SwarmView.wait_for` waits 
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import threading
 import time
@@ -38,6 +37,7 @@ from protocol.freshness import FreshnessConfig, Receiver
 from protocol.messages import AgentState, Event, Message, Status, decode
 from protocol.signing import KeyLike, as_signer
 from protocol.swarmclock import SwarmClock
+from protocol.zconfig import undeclare_all
 
 log = logging.getLogger("vlswarm.gcs")
 
@@ -124,10 +124,7 @@ class SwarmView:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        for ent in reversed(self._entities):
-            with contextlib.suppress(Exception):  # the session may already be closed
-                ent.undeclare()
-        self._entities = []
+        undeclare_all(self._entities)
 
     # ------------------------------------------------------------------ queries
     def members(self) -> frozenset[int]:

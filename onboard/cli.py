@@ -12,28 +12,13 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import NoReturn
 
 from onboard.mavlink_link import LinkConfig, MavlinkUrlError, check_url
 from onboard.mission import MissionError, load
+from protocol.cliargs import OneLineParser, sysid
 from protocol.errors import LinkError, ProtocolError, SwarmKeyError
 from protocol.keys import resolve_key
 from protocol.zconfig import ZenohSettings
-
-
-class OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def _sysid(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if not 1 <= v <= 255:
-        raise argparse.ArgumentTypeError(f"must be in 1..255, got {v}")
-    return v
 
 
 def _url(text: str) -> str:
@@ -49,12 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink", required=True, type=_url, metavar="URL",
                    help="the autopilot, as pymavlink takes it: tcp:127.0.0.1:5760, udp:0.0.0.0:14550, "
                         "udpout:HOST:PORT, /dev/ttyUSB0,57600")
-    p.add_argument("--sysid", type=_sysid, default=None, help="the autopilot's sysid (default: its heartbeat's)")
+    p.add_argument("--sysid", type=sysid, default=None, help="the autopilot's sysid (default: its heartbeat's)")
     p.add_argument("--key-file", default=None, metavar="F", help="swarm key file (or $VLSWARM_KEY)")
     p.add_argument("--insecure", action="store_true", help="no key: use the public demo key (never in flight)")
     p.add_argument("--zenoh-config", default=None, metavar="F", help="Zenoh JSON5 config (default: loopback)")
     p.add_argument("--log-dir", default=None, metavar="D", help="tick log, events, MAVLink tlog and summary")
-    p.add_argument("--gcs-sysid", type=_sysid, default=255,
+    p.add_argument("--gcs-sysid", type=sysid, default=255,
                    help="source sysid of our MAVLink (the autopilot's MAV_GCS_SYSID, for its GCS failsafe)")
     p.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
                    help="give up if the autopilot is not heard within S seconds")

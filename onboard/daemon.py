@@ -109,11 +109,14 @@ class AutopilotClock:
 class Stats:
     ticks: int = 0
     commands: int = 0
-    nacks: int = 0
     nacks_by_command: dict[int, int] = field(default_factory=dict)  # arming is refused until pre-arm passes
     acks: int = 0
     telemetry_losses: int = 0
     latency_ms: deque = field(default_factory=lambda: deque(maxlen=20000))
+
+    @property
+    def nacks(self) -> int:
+        return sum(self.nacks_by_command.values())
 
     def latency(self) -> dict[str, float]:
         if not self.latency_ms:
@@ -278,7 +281,6 @@ class Daemon:
                     self.fusion.mode = self._mode_requested
                     self._mode_requested = None
             else:
-                self.stats.nacks += 1
                 self.stats.nacks_by_command[msg.command] = self.stats.nacks_by_command.get(msg.command, 0) + 1
                 log.warning("autopilot refused command %d (MAV_RESULT %d)", msg.command, msg.result)
             return False

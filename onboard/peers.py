@@ -49,7 +49,7 @@ from protocol.messages import (
     Status,
 )
 from protocol.signing import KeyLike, as_signer
-from protocol.zconfig import ZenohSettings, loopback_settings, open_session
+from protocol.zconfig import ZenohSettings, loopback_settings, open_session, undeclare_all
 
 log = logging.getLogger("vlswarm.peers")
 
@@ -257,12 +257,7 @@ class PeerLink:
 
     def close(self) -> None:
         """Undeclare everything (peers see our token go: a leave) and close our session."""
-        for ent in reversed(self._entities):
-            try:
-                ent.undeclare()
-            except Exception as e:  # already closed: nothing left to release
-                log.debug("undeclare: %s", e)
-        self._entities.clear()
+        undeclare_all(self._entities)
         if self._session is not None and self._given_session is None:
             try:
                 self._session.close()

@@ -13,7 +13,6 @@ in as a duplicate.
 
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -26,6 +25,7 @@ from .errors import CodecError
 from .freshness import FreshnessConfig, Receiver
 from .messages import Ack, AckResult, AgentState, CommandCode, OperatorCommand
 from .signing import KeyLike, as_signer
+from .zconfig import undeclare_all
 
 DEFAULT_OPERATOR_ID: Final[int] = 255  # MAVLink's customary GCS system id
 MAX_EPOCH: Final[int] = 0xFFFF
@@ -102,10 +102,7 @@ class Commander:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        for ent in reversed(self._entities):
-            with contextlib.suppress(Exception):  # session already closed: nothing to release
-                ent.undeclare()
-        self._entities = []
+        undeclare_all(self._entities)
 
     def _on_sample(self, sample: Any) -> None:
         try:

@@ -19,6 +19,7 @@ The default endpoints follow :func:`loopback_endpoint`: agent ``k`` listens on
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -28,6 +29,8 @@ from .errors import LinkError
 
 if TYPE_CHECKING:  # zenoh is imported lazily: the codec must not need it
     import zenoh
+
+log = logging.getLogger("vlswarm.zenoh")
 
 DEFAULT_BASE_PORT: Final[int] = 17400
 DEFAULT_LEASE_MS: Final[int] = 3000
@@ -125,3 +128,17 @@ def loopback_config_text(
         "transport": {"link": {"tx": {"lease": int(lease_ms)}}},
     }
     return json.dumps(conf, indent=2) + "\n"
+
+
+def undeclare_all(entities: list) -> None:
+    """Undeclare Zenoh publishers, subscribers and tokens, newest first, and empty the list.
+
+    Errors are ignored: at shut-down the session may already be closed, and then there is
+    nothing left to release.
+    """
+    while entities:
+        ent = entities.pop()
+        try:
+            ent.undeclare()
+        except Exception as e:  # already closed with its session
+            log.debug("undeclare: %s", e)

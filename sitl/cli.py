@@ -13,20 +13,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from typing import NoReturn
+
+from protocol.cliargs import OneLineParser
 
 SUBCOMMANDS: dict[str, str] = {
     "vehicles": "sitl.cli_vehicles",
     "sim": "sitl.cli_sim",
     "demo": "sitl.cli_demo",
 }
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """ArgumentParser whose errors are one line on stderr and exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,18 +10,12 @@ import math
 import signal
 import sys
 
+from protocol.cliargs import positive as _positive
 from sitl.faults import FaultPlan, parse_at, parse_glitch, parse_gps_loss, parse_loss
 from sitl.mavlink_server import Swarm
 from sitl.truth import TruthRecorder
 
 HELP = "N simulated ArduPlane-like vehicles: vehicle i on TCP 127.0.0.1:BASE+10*i, sysid i+1"
-
-
-def _positive(text: str) -> float:
-    v = float(text)
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
-    return v
 
 
 def _nonneg(text: str) -> float:

@@ -17,6 +17,7 @@ from typing import Any
 
 from protocol import keyspace
 from protocol.messages import AgentState, CommandCode, OperatorCommand
+from protocol.zconfig import undeclare_all
 
 
 class HostilePeer:
@@ -54,9 +55,7 @@ class HostilePeer:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join(5.0)
-        for e in self._entities:
-            with contextlib.suppress(Exception):  # the session is closing: nothing left to release
-                e.undeclare()
+        undeclare_all(self._entities)
 
     def _capture(self, sample: Any) -> None:
         with contextlib.suppress(Exception), self._lock:  # never let a callback raise on Zenoh's thread

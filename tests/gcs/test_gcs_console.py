@@ -13,7 +13,6 @@ import io
 import json
 import os
 import re
-import socket
 import sys
 import threading
 import time
@@ -31,6 +30,7 @@ from protocol.flags import Flag
 from protocol.keys import write_key_file
 from protocol.keyspace import state_key
 from protocol.zconfig import ZenohSettings, open_session
+from sitl.ports import free_ports
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
@@ -59,16 +59,10 @@ class MuteLink(PeerLink):
         pass
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class FakeAgent:
     def __init__(self, sysid: int, clock: AgentClock, *, mute: bool = False) -> None:
         self.sysid = sysid
-        self.port = free_port()
+        self.port = free_ports(1)[0]
         self.phase = 1
         self.flags: int = READY
         self.mode = GUIDED
@@ -210,7 +204,7 @@ def test_status_prints_every_agent_and_its_mode(team: Swarm, tmp_path: Path, key
 
 def test_status_with_nobody_there(tmp_path: Path, key_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
     empty = tmp_path / "empty.json5"
-    nobody = {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{free_port()}"]},
+    nobody = {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{free_ports(1)[0]}"]},
               "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}}}  # fmt: skip
     empty.write_text(json.dumps(nobody))
     code, _, err = gcs(capsys, "--zenoh-config", str(empty), "--key-file", str(key_file), "--swarm", SWARM,

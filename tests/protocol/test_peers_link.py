@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -15,18 +14,13 @@ from protocol import AgentState, CommandCode, OperatorCommand
 from protocol.commander import Commander
 from protocol.keyspace import cmd_key, state_key
 from protocol.zconfig import ZenohSettings, open_session
+from sitl.ports import free_ports
 
 pytestmark = pytest.mark.integration
 
 KEY = bytes(range(100, 132))
 SWARM = "itest"
 TEAM = frozenset({1, 2, 3, 4})
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(cond: Callable[[], bool], timeout: float = 5.0, what: str = "") -> None:
@@ -53,7 +47,7 @@ class Swarm:
         return tuple(f"tcp/127.0.0.1:{p}" for k, p in self.ports.items() if k != exclude)
 
     def add(self, sysid: int, **cfg: object) -> PeerLink:
-        port = self.ports.setdefault(sysid, free_port())
+        port = self.ports.setdefault(sysid, free_ports(1)[0])
         settings = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",),
                                  connect=self.endpoints(exclude=sysid))  # fmt: skip
         link = PeerLink(
@@ -244,7 +238,7 @@ def test_killed_agent_drops_out_and_leaves(swarm: Swarm) -> None:
     import sys
     from pathlib import Path
 
-    port = free_port()
+    port = free_ports(1)[0]
     root = Path(__file__).resolve().parents[2]
     proc = subprocess.Popen(
         [sys.executable, "-c", _AGENT_SCRIPT, SWARM, f"tcp/127.0.0.1:{port}",
