@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 from numpy.typing import ArrayLike
 
-from onboard.mission import AutopilotLink, Envelope
+from onboard.mission import AutopilotLink, Envelope, G
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,6 +35,9 @@ class GuidedCommand:
     lateral_accel: float  # m/s², the turn's limit (sets the bank)
     altitude: float  # m above the mission origin
     heading: bool = False  # course_deg is the airframe's heading (GUIDED_CHANGE_HEADING p1 = 1)
+    # The bank that gives the asked lateral acceleration now (rad, positive right wing down):
+    # what SET_ATTITUDE_TARGET forces when the mission's autopilot.lateral is "roll".
+    roll: float = 0.0
 
 
 def compass_deg(vx_east: float, vy_north: float) -> float:
@@ -51,12 +54,15 @@ def _deg360(a: float) -> float:
 def acceleration_to_command(
     acc: ArrayLike, vel: ArrayLike, airspeed: float, altitude: float,
     envelope: Envelope, link: AutopilotLink, heading: float | None = None,
+    turn_efficiency: float = 1.0,
 ) -> GuidedCommand:
     """Convert the horizontal acceleration ``acc`` (ENU m/s²) into a GUIDED command.
 
     ``vel`` is the measured ground velocity (ENU m/s), ``airspeed`` the measured airspeed,
     ``heading`` the airframe's true heading (rad clockwise from north) when known: then the
     conversion is about the air velocity and the command is a heading (see the module).
+    ``turn_efficiency`` is the lateral acceleration the airframe gets per g·tan(bank)
+    (:class:`TurnEfficiency`); the roll is asked for the acceleration normal to the velocity.
     """
     vx, vy = float(vel[0]), float(vel[1])
     V = math.hypot(vx, vy)
@@ -72,7 +78,18 @@ def acceleration_to_command(
         return GuidedCommand(mid, course, envelope.max_lateral_accel, altitude)
     tx, ty = vx / V, vy / V
     a_t = ax * tx + ay * ty
-    speed = min(max(airspeed + a_t * link.tau_speed, envelope.airspeed_min), envelope.airspeed_max)
+    a_n = tx * ay - ty * ax  # left (counter-clockwise) positive
+    bank_max = math.radians(envelope.max_bank_deg)
+    eff = max(turn_efficiency, 0.1)
+    roll = -math.atan(a_n / (G * eff))
+    roll = min(max(roll, -bank_max), bank_max)
+    # The turn first: when the bank limit cannot give a_n, the turn rate a_n/V is still had by
+    # flying slower (at V·a_max/|a_n|). On ArduPlane (0.75 of g·tan(bank)) a 20 m/s splay
+    # manoeuvre could not hold R0 = 60 m at 35 deg: the circle swelled to 75 m and the phase
+    # law chased its own radial error.
+    a_max = eff * G * math.tan(bank_max)
+    turn_cap = V * a_max / abs(a_n) if abs(a_n) > a_max else math.inf
+    speed = min(max(min(airspeed + a_t * link.tau_speed, turn_cap), envelope.airspeed_min), envelope.airspeed_max)
     # The course of the velocity asked for one course-response time ahead. For small
     # accelerations this is a turn rate of a_n/V; when the law asks to reverse (a fixed wing
     # cannot brake through zero) it is a turn at the bank limit towards the asked velocity.
@@ -89,7 +106,53 @@ def acceleration_to_command(
     dpsi = min(max(dpsi, -w_max * link.tau_course), w_max * link.tau_course)
     course_math = math.atan2(ty, tx) + dpsi
     course = _deg360(90.0 - math.degrees(course_math))
-    return GuidedCommand(speed, course, envelope.max_lateral_accel, altitude, as_heading)
+    return GuidedCommand(speed, course, envelope.max_lateral_accel, altitude, as_heading, roll)
+
+
+@dataclass
+class TurnEfficiency:
+    """How much of a coordinated turn's g·tan(bank) the airframe really gets, learnt in flight.
+
+    Measured on ArduPlane SITL (plane model, forced roll in GUIDED): 25 deg of bank at 15.3 m/s
+    turned at 12.5 deg/s where g·tan(bank)/V gives 17.1, i.e. 0.73 of it (0.75 at 20 deg). The
+    stub's ideal airframe gets 1. The estimate is the ratio of two first-order filters of
+    ``tau`` seconds, of the turn's lateral acceleration V·psi_dot and of g·tan(phi): a ratio of
+    samples would be biased by any roll oscillation (psi_dot lags phi, and the ratio blows up as
+    phi crosses small values). Only turns whose filtered g·tan(phi) exceeds that of ``min_bank``
+    update it, bounded to [``lo``, ``hi``] so that nothing can ask for an absurd bank.
+    """
+
+    tau: float = 10.0
+    lo: float = 0.5
+    hi: float = 1.3
+    min_bank: float = math.radians(8.0)
+    value: float = 1.0
+    _last: tuple[float, float] | None = None  # (t, course)
+    _lat: float = 0.0  # filtered V·psi_dot, m/s²
+    _ideal: float = 0.0  # filtered g·tan(phi), m/s²
+
+    def update(self, now: float, heading: float | None, roll: float | None, airspeed: float,
+               flying: bool = True) -> float:
+        """Fold in the course (or heading) ``heading`` (rad) and ``roll`` (rad) at ``now``."""
+        if heading is None or roll is None or not flying or airspeed < 5.0 or not math.isfinite(roll):
+            self._last = None
+            return self.value
+        last, self._last = self._last, (now, heading)
+        if last is None:
+            return self.value
+        dt = now - last[0]
+        if not 0.02 <= dt <= 0.5:
+            return self.value
+        psi_dot = ((heading - last[1] + math.pi) % (2.0 * math.pi) - math.pi) / dt
+        a = 1.0 - math.exp(-dt / self.tau)
+        lat, ideal = airspeed * psi_dot, G * math.tan(roll)
+        if not (math.isfinite(lat) and math.isfinite(ideal)):
+            return self.value
+        self._lat += (lat - self._lat) * a
+        self._ideal += (ideal - self._ideal) * a
+        if abs(self._ideal) >= G * math.tan(self.min_bank) and self._lat * self._ideal > 0.0:
+            self.value = min(max(self._lat / self._ideal, self.lo), self.hi)
+        return self.value
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,8 +185,10 @@ class CommandBudget:
         self._tokens = self._capacity
         self._t_last: float | None = None
 
-    def due(self, cmd: GuidedCommand, now: float) -> list[str]:
-        """The kinds ('airspeed', 'course', 'altitude') to send now; marks them as sent."""
+    def due(self, cmd: GuidedCommand, now: float, course: bool = True) -> list[str]:
+        """The kinds ('airspeed', 'course', 'altitude') to send now; marks them as sent.
+
+        ``course`` False leaves the course out (the turn is forced by roll instead)."""
         link = self.link
         if self._t_last is not None:
             dt = max(0.0, now - self._t_last)
@@ -147,6 +212,8 @@ class CommandBudget:
             ("airspeed", s.airspeed, cmd.airspeed, link.deadband_speed, s.t_airspeed, False),
             ("altitude", s.altitude, cmd.altitude, link.deadband_alt, s.t_altitude, False),
         ):
+            if kind == "course" and not course:
+                continue
             score = need(old, new, band, t_old, wrap)
             if score > 0:
                 wants.append((score, kind))

@@ -14,7 +14,7 @@ import numpy as np
 
 from onboard import coordination as co
 from onboard.anticollision import avoidance_acceleration
-from onboard.commands import CommandBudget, GuidedCommand, acceleration_to_command
+from onboard.commands import CommandBudget, GuidedCommand, TurnEfficiency, acceleration_to_command
 from onboard.mission import Mission
 from onboard.phases import (
     Decision,
@@ -53,6 +53,20 @@ class MavCommand:
     frame: int = FRAME_GLOBAL_INT
 
 
+@dataclass(frozen=True, slots=True)
+class AttitudeTarget:
+    """SET_ATTITUDE_TARGET forcing the roll only (rad, positive right wing down).
+
+    ArduPlane GUIDED flies a forced roll for 3 s after the last one, with TECS still on pitch
+    and throttle (the GUIDED_CHANGE_SPEED/ALTITUDE setpoints), so it is sent every tick.
+    """
+
+    roll: float
+
+
+Action = MavCommand | AttitudeTarget
+
+
 def set_mode(mode: int) -> MavCommand:
     return MavCommand(CMD_DO_SET_MODE, (1.0, float(mode), 0.0, 0.0, 0.0, 0.0, 0.0))
 
@@ -78,6 +92,7 @@ class OwnState:
     #   used instead of the heading when given.
     heading: float | None = None
     wind: tuple[float, float] | None = None
+    roll: float | None = None  # rad, positive right wing down (ATTITUDE.roll): the turn efficiency
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,8 +101,9 @@ class Tick:
     acc: np.ndarray  # coordination + anti-collision, ENU m/s²
     avoid: np.ndarray  # the anti-collision part
     command: GuidedCommand | None
-    actions: tuple[MavCommand, ...]
+    actions: tuple[Action, ...]
     commanding: bool  # False while the core holds off (Phase 0, not in GUIDED)
+    turn_eff: float = 1.0  # the TurnEfficiency estimate the roll was asked with
 
 
 @dataclass
@@ -106,6 +122,7 @@ class TakeoffSequencer:
     state: str = "wait_position"
     _last_try: float = -math.inf
     _repositioned: bool = False  # DO_REPOSITION to WP0 sent at least once
+    _slowed: bool = False  # the airspeed is down to V0 after the full-throttle climb
     _level_since: float | None = None
 
     def step(self, now: float, own: OwnState) -> tuple[list[MavCommand], bool]:
@@ -139,6 +156,12 @@ class TakeoffSequencer:
                 retry = True
         if self.state == "goto_wp0":
             wp0 = m.waiting.wp0
+            if own.mode == MODE_GUIDED and self._repositioned and not self._slowed and retry:
+                # TAKEOFF climbs at full throttle and the reposition loiters at the cruise speed:
+                # ArduPlane reached WP0 at 26-27 m/s, and its circle overshot by 170 m. Arrive at V0.
+                self._last_try = now
+                self._slowed = own.airspeed <= m.V0 + 2.0
+                out.append(MavCommand(CMD_GUIDED_CHANGE_SPEED, (0.0, m.V0, 0.0, 0, 0, 0, 0)))
             if own.mode == MODE_GUIDED and self._repositioned:
                 # The autopilot circles WP0 at R0 once there: arriving on that circle is arriving.
                 reach = m.waiting.R0 + self.wp0_radius
@@ -166,6 +189,7 @@ class AgentCore:
     sequencer: TakeoffSequencer = field(init=False)
     budget: CommandBudget = field(init=False)
     wind: WindEstimator = field(init=False)
+    turn: TurnEfficiency = field(init=False)
     _last_mode: int | None = None
 
     def __post_init__(self) -> None:
@@ -175,13 +199,14 @@ class AgentCore:
         self.sequencer = TakeoffSequencer(self.mission, self.sysid)
         self.budget = CommandBudget(self.mission.autopilot)
         self.wind = WindEstimator(tau=self.mission.wind.filter_s)
+        self.turn = TurnEfficiency()
 
     def step(
         self, now: float, own: OwnState, peers: list[PeerState],
         command: OperatorCommand | None = None,
     ) -> Tick:
         m = self.mission
-        actions: list[MavCommand] = []
+        actions: list[Action] = []
         takeoff_done = False
         if self.manager.phase == Phase.TAKEOFF:
             acts, takeoff_done = self.sequencer.step(now, own)
@@ -189,7 +214,14 @@ class AgentCore:
         if own.mode != self._last_mode:
             self.budget.reset()  # a mode change clears ArduPlane's GUIDED overrides
             self._last_mode = own.mode
-        self.wind.update(now, own.vel, own.airspeed, own.heading, own.wind, own.flying)
+        w = self.wind.update(now, own.vel, own.airspeed, own.heading, own.wind, own.flying)
+        by_roll = m.autopilot.lateral == "roll"
+        # With the roll forced, the turn is judged on the air velocity's course (ground velocity
+        # less the wind estimate), not on the nose: ArduPlane's airframe slips in a turn, and its
+        # heading swings with every roll change (adverse yaw), which fed back into the roll asked.
+        air = (own.vel[0] - w[0], own.vel[1] - w[1], own.vel[2]) if self.wind.valid else own.vel
+        air_course = math.atan2(air[0], air[1]) if math.hypot(air[0], air[1]) >= 3.0 else None
+        self.turn.update(now, air_course if by_roll else own.heading, own.roll, own.airspeed, own.flying)
         V0 = self._nominal_speed()
         self.manager.ground_speed = V0
         kin = Kinematics(own.pos, own.vel)
@@ -201,7 +233,7 @@ class AgentCore:
             flags = int(d.flags | (Flag.HOLD if d.phase != Phase.TAKEOFF else 0))
             if flags != d.flags:
                 d = replace(d, flags=flags)
-            return Tick(d, zero, zero, None, tuple(actions), False)
+            return Tick(d, zero, zero, None, tuple(actions), False, self.turn.value)
 
         s = d.setting
         k = s.members.index(self.sysid)
@@ -228,12 +260,14 @@ class AgentCore:
         )
         total = acc + avoid
         cmd = acceleration_to_command(
-            total, own.vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope, m.autopilot,
-            own.heading,
+            total, air if by_roll else own.vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope,
+            m.autopilot, None if by_roll else own.heading, self.turn.value,
         )
-        for kind in self.budget.due(cmd, now):
+        for kind in self.budget.due(cmd, now, course=not by_roll):
             actions.append(guided_command(kind, cmd))
-        return Tick(d, total, avoid, cmd, tuple(actions), True)
+        if by_roll:
+            actions.append(AttitudeTarget(cmd.roll))
+        return Tick(d, total, avoid, cmd, tuple(actions), True, self.turn.value)
 
     def _nominal_speed(self) -> float:
         """Table I's V0 for the estimated wind: on every course its airspeed keeps the

@@ -38,8 +38,9 @@ from onboard.core import (
     MODE_GUIDED,
     MODE_LOITER,
     MODE_RTL,
+    Action,
     AgentCore,
-    MavCommand,
+    AttitudeTarget,
     OwnState,
     Tick,
     set_mode,
@@ -187,10 +188,11 @@ class Daemon:
         self._wait(ready, deadline, "no position and SYSTEM_TIME from the autopilot")
         if not self.fusion.flying():
             # TKOFF_ALT is above home, which only a valid position tells (ArduPlane reports 0 before).
-            self._wait(self.fusion.position_valid, deadline, "no valid position (GPS fix and EKF origin)")
-            p = self.fusion.position
-            assert p is not None and self.fusion.alt_rel is not None
-            home_amsl = p.alt - self.fusion.alt_rel  # TKOFF_ALT is above home; layers are above the origin
+            self._wait(lambda: self.fusion.position_valid() and self.fusion.home_amsl is not None, deadline,
+                       "no valid position and home (GPS fix, EKF origin, HOME_POSITION)")
+            home_amsl = self.fusion.home_amsl
+            assert home_amsl is not None
+            # TKOFF_ALT is above home; layers are above the origin.
             self._set_takeoff_altitude(m.origin.alt + m.altitude_of(sysid) - home_amsl, deadline)
         self.core = AgentCore(m, sysid)
         self.peers = PeerLink(
@@ -213,6 +215,9 @@ class Daemon:
         With one TKOFF_ALT for the whole team the aircraft would converge on WP0's circle while
         still climbing through each other's layers.
         """
+        # ArduPlane's TKOFF_ALT is an INT16 (59.9 reads back as 59): ask for whole metres, and
+        # round up, so that the climb never stops short of the layer.
+        layer = float(math.ceil(layer - 0.05))
         seen: dict[str, float] = {}
         asked = -math.inf
 
@@ -221,21 +226,23 @@ class Daemon:
             if time.monotonic() - asked > 1.0:  # PARAM_SET is not acked: resend until PARAM_VALUE echoes it
                 self.link.set_param(self.sysid, "TKOFF_ALT", layer)
                 asked = time.monotonic()
-            return abs(seen.get("TKOFF_ALT", math.nan) - layer) < 0.01
+            return abs(seen.get("TKOFF_ALT", math.nan) - layer) < 0.5
 
         self._param_echo = seen
         try:
-            self._wait(echoed, min(deadline, time.monotonic() + 10.0), f"TKOFF_ALT = {layer:.0f} not confirmed")
+            self._wait(echoed, min(deadline, time.monotonic() + 10.0), f"TKOFF_ALT = {layer:.0f} not confirmed",
+                       within=10.0)
         finally:
             self._param_echo = None
         log.info("sysid %d: TKOFF_ALT = %.0f m above home (its layer)", self.sysid, layer)
 
-    def _wait(self, cond: Any, deadline: float, what: str) -> None:
+    def _wait(self, cond: Any, deadline: float, what: str, within: float | None = None) -> None:
         while not cond():
             if self.stop.is_set():
                 raise DaemonError("stopped while starting")
             if time.monotonic() >= deadline:
-                raise DaemonError(f"{what} on {self.link.url} within {self.cfg.connect_timeout:.0f} s")
+                limit = self.cfg.connect_timeout if within is None else within
+                raise DaemonError(f"{what} on {self.link.url} within {limit:.0f} s")
             msg = self.link.recv(0.2)
             if msg is not None:
                 if msg.get_type() == "PARAM_VALUE" and self._param_echo is not None:
@@ -392,7 +399,10 @@ class Daemon:
         return int(CommandCode.GO if d.phase >= Phase.TRANSITION else CommandCode.NONE if d.epoch == 0
                    else CommandCode.ABORT)
 
-    def _send(self, cmd: MavCommand) -> None:
+    def _send(self, cmd: Action) -> None:
+        if isinstance(cmd, AttitudeTarget):
+            self.link.send_roll(self.sysid, cmd.roll)  # not a COMMAND: no ACK, refreshed every tick
+            return
         if cmd.command == CMD_DO_SET_MODE:
             self._mode_requested = int(cmd.params[1])
         if self.link.send_command(self.sysid, cmd):

@@ -9,6 +9,7 @@ telemetry streams, heartbeats, and writes the tlog. What the messages mean is
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 import time
@@ -26,6 +27,10 @@ log = logging.getLogger("vlswarm.mavlink")
 COMP_ONBOARD_COMPUTER = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 COMP_AUTOPILOT = 1
 
+# SET_ATTITUDE_TARGET type_mask: ignore the attitude (128), pitch rate (2), yaw rate (4) and
+# throttle (64); ArduPlane then forces the roll alone.
+ROLL_ONLY_MASK = 128 | 64 | 4 | 2
+
 # The telemetry the loop needs, with the intervals it needs them at (autopilot seconds).
 STREAMS: dict[str, float] = {
     "GLOBAL_POSITION_INT": 0.1,  # the 10 Hz tick
@@ -35,6 +40,7 @@ STREAMS: dict[str, float] = {
     "GPS_RAW_INT": 0.5,  # fix type: GPS valid or not
     "EXTENDED_SYS_STATE": 1.0,  # landed state
     "SYS_STATUS": 1.0,
+    "HOME_POSITION": 2.0,  # TKOFF_ALT is above home: ArduPlane's GLOBAL_POSITION_INT.alt is 0 until then
 }
 
 _URL_FORMS = (
@@ -142,6 +148,22 @@ class MavlinkLink:
             )
         return self._guard(
             self.conn.mav.command_long_send, target, COMP_AUTOPILOT, cmd.command, 0, *(float(x) for x in p)
+        )
+
+    def send_roll(self, target: int, roll: float) -> bool:
+        """SET_ATTITUDE_TARGET that forces the roll only (rad, right wing down positive).
+
+        ArduPlane reads the type mask inverted: with the attitude ignored (bit 7) and the roll
+        rate bit clear, only the roll of the quaternion is taken; pitch, yaw and throttle stay
+        with TECS and the navigation (GCS_MAVLINK_Plane::handle_set_attitude_target).
+        """
+        assert self.conn is not None
+        if not math.isfinite(roll):
+            self.send_errors += 1
+            return False
+        q = [math.cos(roll / 2.0), math.sin(roll / 2.0), 0.0, 0.0]
+        return self._guard(
+            self.conn.mav.set_attitude_target_send, 0, target, COMP_AUTOPILOT, ROLL_ONLY_MASK, q, 0.0, 0.0, 0.0, 0.0,
         )
 
     def heartbeat(self) -> bool:

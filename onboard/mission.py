@@ -177,6 +177,9 @@ class Transitions:
     filter_s: float = 2.0  # s, low-pass on the criteria so that GPS noise does not reset a dwell
 
 
+LATERAL_MODES = ("roll", "heading")
+
+
 @dataclass(frozen=True, slots=True)
 class AutopilotLink:
     """How accelerations become GUIDED commands, and how often they may be sent."""
@@ -188,6 +191,11 @@ class AutopilotLink:
     deadband_alt: float = 0.5  # m
     max_commands_per_s: float = 15.0  # link budget for all three commands together
     telemetry_timeout: float = 2.0  # s without telemetry: stop commanding
+    # How the turn is asked: "roll" forces the bank with SET_ATTITUDE_TARGET (roll only; ArduPlane
+    # GUIDED keeps TECS on pitch and throttle, and falls back to loitering its guided point 3 s
+    # after the last one, so a dead companion leaves a circling aircraft); "heading" uses
+    # GUIDED_CHANGE_HEADING, a proportional-only heading hold that ArduPlane keeps forever.
+    lateral: str = "roll"
 
 
 @dataclass(frozen=True, slots=True)
@@ -389,7 +397,9 @@ def _build(doc: dict[str, Any]) -> Mission:
     transitions = _dataclass(Transitions, doc.get("transitions", {}), "transitions")
     _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions)))
     autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
-    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
+    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink) if f.name != "lateral"))
+    if autopilot.lateral not in LATERAL_MODES:
+        raise MissionError(f"autopilot.lateral = {autopilot.lateral!r}: expected one of {', '.join(LATERAL_MODES)}")
     peers = _dataclass(PeerSettings, doc.get("peers", {}), "peers")
     _positive(peers, "peers", ("rate_hz", "timeout"))
     wind = _dataclass(WindSettings, doc.get("wind", {}), "wind")
@@ -453,6 +463,10 @@ def _dataclass(cls: type, t: Any, where: str) -> Any:
         if isinstance(default, bool):
             if not isinstance(v, bool):
                 raise MissionError(f"{where}.{k} = {v!r}: expected true or false")
+            kwargs[k] = v
+        elif isinstance(default, str):
+            if not isinstance(v, str):
+                raise MissionError(f"{where}.{k} = {v!r}: expected a string")
             kwargs[k] = v
         elif k == "constraint_bearing_deg" and v is False:
             kwargs[k] = None  # `false` disables the phase constraint

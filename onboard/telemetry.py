@@ -22,6 +22,7 @@ from onboard.mission import Origin
 from onboard.wind import wind_from_meteo
 
 GPS_FIX_3D = 3
+NO_ORIGIN_DEG = 0.01  # |lat| and |lon| below this: the estimator's offsets from (0, 0), not a place
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
@@ -63,9 +64,11 @@ class TelemetryFusion:
         self.fix_type: int | None = None
         self.airspeed: float | None = None
         self.yaw: float | None = None  # rad clockwise from north, ATTITUDE
+        self.roll: float | None = None  # rad, right wing down positive, ATTITUDE
         self.wind: tuple[float, float] | None = None  # (east, north) m/s the air moves, ArduPilot's WIND
         self.landed_state: int | None = None
         self.alt_rel: float | None = None
+        self.home_amsl: float | None = None  # m, HOME_POSITION.altitude
         self.unix_minus_boot: float | None = None  # s, from SYSTEM_TIME
         self.last_rx_wall: float | None = None
         self.received = 0
@@ -110,8 +113,11 @@ class TelemetryFusion:
             self.airspeed = float(msg.airspeed)
         elif mtype == "ATTITUDE":
             self.yaw = float(msg.yaw)
+            self.roll = float(msg.roll)
         elif mtype == "WIND":  # ArduPilot's own estimate, direction the wind comes *from*
             self.wind = wind_from_meteo(float(msg.speed), float(msg.direction))
+        elif mtype == "HOME_POSITION":
+            self.home_amsl = msg.altitude * 1e-3
         elif mtype == "EXTENDED_SYS_STATE":
             self.landed_state = int(msg.landed_state)
         return False
@@ -129,9 +135,10 @@ class TelemetryFusion:
         return self.unix_minus_boot + self.position.time_boot_ms * 1e-3
 
     def position_valid(self) -> bool:
-        """ArduPlane reports lat/lon 0 until its estimator has an origin; a lost fix is invalid."""
+        """ArduPlane reports lat/lon about 0 until its estimator has an origin (metres from
+        (0, 0): 2554e-7 deg was seen); a lost fix is invalid."""
         p = self.position
-        if p is None or (p.lat == 0.0 and p.lon == 0.0):
+        if p is None or (abs(p.lat) < NO_ORIGIN_DEG and abs(p.lon) < NO_ORIGIN_DEG):
             return False
         return self.fix_type is None or self.fix_type >= GPS_FIX_3D
 
@@ -151,5 +158,5 @@ class TelemetryFusion:
             t=self.time(), pos=pos, vel=(p.ve, p.vn, -p.vd),
             airspeed=self.airspeed if self.airspeed is not None else speed,
             mode=self.mode, armed=self.armed, position_valid=valid, flying=self.flying(),
-            heading=self.yaw, wind=self.wind,
+            heading=self.yaw, wind=self.wind, roll=self.roll,
         )

@@ -14,6 +14,7 @@ import numpy as np
 TICK_COLUMNS: tuple[str, ...] = (
     "t", "sysid", "phase", "epoch", "flags", "x", "y", "z", "vx", "vy", "vl_x", "vl_y", "r", "r0",
     "potential", "potential_min", "acc_x", "acc_y", "cmd_airspeed", "cmd_course", "cmd_alt", "N", "M",
+    "airspeed", "roll", "cmd_roll", "turn_eff",
 )
 
 
@@ -29,4 +30,6 @@ def tick_row(now: float, sysid: int, own: Any, tick: Any) -> tuple:
         d.potential, d.potential_min, float(tick.acc[0]), float(tick.acc[1]),
         c.airspeed if c else math.nan, c.course_deg if c else math.nan, c.altitude if c else math.nan,
         d.setting.N, d.setting.M,
+        own.airspeed, math.degrees(own.roll) if own.roll is not None else math.nan,
+        math.degrees(c.roll) if c else math.nan, tick.turn_eff,
     )

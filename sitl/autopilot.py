@@ -264,6 +264,8 @@ class Autopilot:
         self._ov_heading: float | None = None  # rad
         self._ov_heading_is_cog = True
         self._ov_bank_max: float | None = None
+        self._forced_roll = 0.0  # SET_ATTITUDE_TARGET; not cleared by a mode change, as in ArduPlane
+        self._forced_roll_t = -math.inf
         # GCS failsafe.
         self._gcs_last_seen: float | None = None
         self.failsafe = False
@@ -569,6 +571,27 @@ class Autopilot:
         CMD_GUIDED_CHANGE_HEADING: _cmd_guided_heading,
     }
 
+    FORCED_TIMEOUT_S = 3.0  # ArduPlane's ModeGuided::update: a forced roll lasts 3 s
+
+    def set_attitude_target(self, type_mask: int, q: tuple[float, ...]) -> bool:
+        """SET_ATTITUDE_TARGET as ArduPlane reads it: only in GUIDED; the mask is read inverted,
+        and the roll is forced when the attitude or the roll-rate bit is used. Pitch and
+        throttle forcing are not modelled (TECS keeps them)."""
+        if self.mode != Mode.GUIDED or len(q) != 4 or not _finite(*q):
+            return False
+        used = (type_mask ^ 0xFF) & 0b10000111
+        if not (used & 0b10000001):
+            return False
+        w, x, y, z = q
+        self.force_roll(math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)))
+        return True
+
+    def force_roll(self, roll: float) -> None:
+        """A forced roll (rad), flown in GUIDED for FORCED_TIMEOUT_S from now."""
+        if self.mode == Mode.GUIDED and math.isfinite(roll):
+            self._forced_roll = roll
+            self._forced_roll_t = self.now
+
     def set_position_target_alt(self, alt: float, frame: int) -> bool:
         """SET_POSITION_TARGET_GLOBAL_INT in plane GUIDED: only the altitude is used."""
         if self.mode != Mode.GUIDED or not _finite(alt):
@@ -701,7 +724,9 @@ class Autopilot:
             cmd.bank = self._loiter_bank(bank_max)
         elif m == Mode.GUIDED:
             bmax = min(bank_max, self._ov_bank_max) if self._ov_bank_max else bank_max
-            if self._ov_heading is not None:
+            if self.now - self._forced_roll_t < self.FORCED_TIMEOUT_S:
+                cmd.bank = max(-bank_max, min(bank_max, self._forced_roll))
+            elif self._ov_heading is not None:
                 cmd.bank = self._turn_to(self._ov_heading, self._ov_heading_is_cog, bmax)
             else:
                 cmd.bank = self._loiter_bank(bmax)

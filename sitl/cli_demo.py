@@ -34,9 +34,11 @@ from protocol.flags import Flag
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
 from protocol.zconfig import DEFAULT_BASE_PORT, ZenohSettings, loopback_config_text, open_session
+from sitl.arduplane import ArduPlaneError, Fleet, FleetConfig, TruthTap, default_parm, ensure_isolated, find_binary
 from sitl.cli_vehicles import _count, _port, _positive
 from sitl.hostile import HostilePeer
 from sitl.report import record_from_logs
+from sitl.truth import TruthRecorder
 
 HELP = "the whole mission with real processes: stub vehicles, N vl-onboard daemons, Zenoh, vl-gcs go"
 
@@ -47,7 +49,11 @@ PR_SET_PDEATHSIG = 1
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-n", type=_count, default=3, help="team size (default 3)")
-    p.add_argument("--speedup", type=_positive, default=10.0, help="simulated time / wall time (default 10)")
+    p.add_argument("--speedup", type=_positive, default=None,
+                   help="simulated time / wall time (default 10 on the stub, 1 on ArduPlane)")
+    p.add_argument("--arduplane", default=None, metavar="PATH",
+                   help="fly ArduPlane SITL instances (this binary, or a folder holding `arduplane` and "
+                        "`plane.parm`) instead of the stub; runs inside a loopback-only network namespace")
     p.add_argument("--out", default="runs/demo", metavar="DIR", help="where the report goes (default runs/demo)")
     p.add_argument("--mission", default=None, metavar="FILE", help="mission file (default examples/paper.toml)")
     p.add_argument("--base-port", type=_port, default=5760, help="MAVLink TCP port of vehicle 1 (+10 per vehicle)")
@@ -79,6 +85,8 @@ class Demo:
         self.logs = self.out / "logs"
         self.procs: dict[str, subprocess.Popen] = {}
         self.t_start = time.monotonic()
+        self.fleet: Fleet | None = None
+        self.speedup = args.speedup if args.speedup is not None else (1.0 if args.arduplane else 10.0)
 
     # ------------------------------------------------------------------ processes
     def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
@@ -109,8 +117,12 @@ class Demo:
         self._stop(daemons)
         self._stop(["vehicles"])
         self._stop(list(self.procs))
+        if self.fleet is not None:
+            self.fleet.stop()
 
     def _check_children(self) -> None:
+        if self.fleet is not None:
+            self.fleet.check()
         for name, p in self.procs.items():
             if p.poll() is not None:
                 tail = (self.logs / f"{name}.log").read_text()[-1500:]
@@ -150,14 +162,19 @@ class Demo:
         # On the field 250 m south of WP0, 40 m apart, as the lockstep simulator places them.
         home = mission.origin.to_geodetic(w.east - 40.0 * (n - 1) / 2, w.north - 250.0, 0.0)
         py = sys.executable
-        veh = [py, "-m", "sitl.cli", "vehicles", "-n", str(n), "--speedup", str(a.speedup),
-               "--base-port", str(a.base_port), "--home", f"{home[0]:.7f},{home[1]:.7f},{mission.origin.alt}",
-               "--spacing", "40", "--unix-epoch", str(epoch), "--truth", str(self.out / "truth.csv")]
-        if a.wind:
-            veh += ["--wind", a.wind]
-        if a.gps_noise:
-            veh += ["--gps-noise", a.gps_noise]
-        self._spawn("vehicles", veh)
+        truth_tap = None
+        if a.arduplane:
+            truth_tap = self._start_arduplane(mission, n, int(epoch))
+        else:
+            veh = [py, "-m", "sitl.cli", "vehicles", "-n", str(n), "--speedup", str(self.speedup),
+                   "--base-port", str(a.base_port), "--home",
+                   f"{home[0]:.7f},{home[1]:.7f},{mission.origin.alt}",
+                   "--spacing", "40", "--unix-epoch", str(epoch), "--truth", str(self.out / "truth.csv")]
+            if a.wind:
+                veh += ["--wind", a.wind]
+            if a.gps_noise:
+                veh += ["--gps-noise", a.gps_noise]
+            self._spawn("vehicles", veh)
         for k in range(1, n + 1):
             self._spawn(f"onboard-{k}", [
                 py, "-m", "onboard.cli", "--mission", str(mfile), "--sysid", str(k),
@@ -166,7 +183,8 @@ class Demo:
                 "--connect-timeout", "30",
             ])
         ports = ", ".join(f"{k}: tcp:127.0.0.1:{a.base_port + 10 * (k - 1)}" for k in range(1, n + 1))
-        print(f"vl-sitl demo: {n} vehicles at {a.speedup:g}x, MAVLink {ports}")
+        kind = "ArduPlane SITL instances" if a.arduplane else "vehicles"
+        print(f"vl-sitl demo: {n} {kind} at {self.speedup:g}x, MAVLink {ports}")
         print(f"  MAVProxy: mavproxy.py --master tcp:127.0.0.1:{a.base_port}  (QGroundControl: a TCP link there)")
         print(f"  operator: vl-gcs --zenoh-config {zfile} --key-file {key_file} --swarm {swarm} watch", flush=True)
 
@@ -177,10 +195,31 @@ class Demo:
                               freshness=FreshnessConfig(stale_ms=10**9, future_ms=10**9))
             with watch, (HostilePeer(session, swarm, list(range(1, n + 1))) if a.hostile
                          else contextlib.nullcontext()) as hostile:
-                completed, done_t = self._fly(watch, gcs, n, epoch)
+                try:
+                    completed, done_t = self._fly(watch, gcs, n, epoch)
+                finally:
+                    if truth_tap is not None:
+                        truth_tap.__exit__(None, None, None)
                 sent = dict(hostile.sent) if hostile is not None else {}
         self.stop_all()
+        if truth_tap is not None:
+            truth_tap.recorder.write_csv(self.out / "truth.csv")
         return self._report(mission, epoch, completed, done_t, gcs, sent)
+
+    def _start_arduplane(self, mission, n: int, epoch: int) -> TruthTap:
+        """n ArduPlane SITL instances on the field 250 m south of WP0, 40 m apart, facing north;
+        their truth read on SERIAL1."""
+        binary = find_binary(self.args.arduplane)
+        w = mission.waiting.wp0
+        homes = []
+        for i in range(n):
+            lat, lon, _ = mission.origin.to_geodetic(w.east - 40.0 * (n - 1) / 2 + 40.0 * i, w.north - 250.0, 0.0)
+            homes.append((lat, lon, mission.origin.alt))
+        parm = default_parm(binary)
+        self.fleet = Fleet(FleetConfig(binary, tuple(homes), self.out / "arduplane", speedup=self.speedup,
+                                       start_time=epoch, defaults=(parm,) if parm else ()))
+        self.fleet.start()
+        return TruthTap(n, self.fleet, TruthRecorder()).__enter__()
 
     @staticmethod
     def _swarm_time(watch: Commander, epoch: float) -> float:
@@ -250,13 +289,20 @@ class Demo:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.arduplane:
+        try:
+            find_binary(args.arduplane)
+            ensure_isolated([sys.executable, "-m", "sitl.cli", "demo", *sys.argv[2:]])
+        except ArduPlaneError as e:
+            print(f"vl-sitl demo: {e}", file=sys.stderr)
+            return 2
     demo = Demo(args)
     try:
         return demo.run()
     except KeyboardInterrupt:
         print("\nvl-sitl demo: interrupted; stopping every process", file=sys.stderr)
         return 130
-    except (RuntimeError, OSError, subprocess.TimeoutExpired) as e:
+    except (RuntimeError, OSError, subprocess.TimeoutExpired, ArduPlaneError) as e:
         print(f"vl-sitl demo: {e}", file=sys.stderr)
         return 1
     finally:

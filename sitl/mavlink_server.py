@@ -294,6 +294,9 @@ class VehicleServer:
         elif t == "TIMESYNC":
             if m.tc1 == 0:
                 self._send(client, mav.MAVLink_timesync_message(int(now * 1e9), m.ts1))
+        elif t == "SET_ATTITUDE_TARGET":
+            if self._for_us(m.target_system, m.target_component):
+                ap.set_attitude_target(int(m.type_mask), tuple(m.q))
         elif t == "SET_POSITION_TARGET_GLOBAL_INT":
             if self._for_us(m.target_system, m.target_component):
                 ap.set_position_target_alt(m.alt, m.coordinate_frame)

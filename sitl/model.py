@@ -40,6 +40,15 @@ class ModelParams:
     sink_max: float = 4.0  # m/s
     climb_tau: float = 1.0  # s, lag of the vertical speed on its command
     takeoff_accel: float = 3.0  # m/s², ground roll acceleration
+    # Turn rate per g·tan(bank)/V: 1 for a coordinated turn; ArduPlane SITL's plane model gets
+    # 0.73-0.75 of it (25 deg at 15.3 m/s turned at 12.5 deg/s, not 17.1).
+    turn_efficiency: float = 1.0
+    # Roll response: 0 = the bank slews at bank_rate_max straight to its command; > 0 = a second
+    # order of this natural frequency (rad/s) and damping, still rate-limited. ArduPlane SITL's
+    # step 0 -> 25 deg: 0.1 s dead, 17 deg at 0.3 s, a peak of 30 deg at 0.6 s, settled by 1.2 s
+    # (omega 7, zeta 0.45).
+    roll_omega: float = 0.0
+    roll_zeta: float = 0.45
 
 
 @dataclass(slots=True)
@@ -51,6 +60,7 @@ class ModelState:
     alt: float = 0.0  # m AMSL
     heading: float = 0.0  # rad, true heading of the airframe, clockwise from north
     bank: float = 0.0  # rad, positive right wing down (turning right)
+    bank_rate: float = 0.0  # rad/s (the second-order roll response)
     airspeed: float = 0.0  # m/s
     vz_up: float = 0.0  # m/s, positive up
     on_ground: bool = True
@@ -114,16 +124,23 @@ class FixedWingModel:
         bank_max = p.bank_max
         b_cmd = min(max(c.bank, -bank_max), bank_max)
         bank = s.bank
-        db = b_cmd - bank
-        max_db = p.bank_rate_max * dt
-        bank += min(max(db, -max_db), max_db)
+        if p.roll_omega > 0.0:
+            w = p.roll_omega
+            rate = s.bank_rate + (w * w * (b_cmd - bank) - 2.0 * p.roll_zeta * w * s.bank_rate) * dt
+            rate = min(max(rate, -p.bank_rate_max), p.bank_rate_max)
+            s.bank_rate = rate
+            bank += rate * dt
+        else:
+            db = b_cmd - bank
+            max_db = p.bank_rate_max * dt
+            bank += min(max(db, -max_db), max_db)
         # Vertical speed: lag then clamp; without throttle the aircraft glides down.
         vz_cmd = min(max(c.climb_rate, -sink_max), climb_max) if throttle else -sink_max
         vz = s.vz_up
         vz += (vz_cmd - vz) * (1.0 - math.exp(-dt / p.climb_tau))
         vz = min(max(vz, -sink_max), climb_max)
         # Coordinated turn: psi_dot = g tan(phi) / V.
-        heading = (s.heading + G * math.tan(bank) / v * dt) % (2.0 * math.pi)
+        heading = (s.heading + p.turn_efficiency * G * math.tan(bank) / v * dt) % (2.0 * math.pi)
         # Horizontal airspeed is V cos(gamma); ground velocity adds the wind.
         v_h = math.sqrt(max(v**2 - vz**2, 0.0))
         s.north += (v_h * math.cos(heading) + self.wind_north) * dt

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from onboard.core import AgentCore, OwnState, Tick
+from onboard.core import AgentCore, AttitudeTarget, OwnState, Tick
 from onboard.mission import Mission, Team
 from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from sitl.autopilot import Autopilot
@@ -170,6 +170,9 @@ class Simulation:
                 a.pending_cmd = None
                 a.last = tick
                 for act in tick.actions:
+                    if isinstance(act, AttitudeTarget):
+                        a.ap.force_roll(act.roll)
+                        continue
                     res = a.ap.handle_command(act.command, act.params, is_int=act.is_int, frame=act.frame, now=now)
                     if res != 0:
                         self.record.count(f"nack_{act.command}_{res}")
@@ -205,6 +208,7 @@ class Simulation:
         return OwnState(
             t=now, pos=pos, vel=(ve, vn, vu), airspeed=st.airspeed, mode=int(ap.mode), armed=ap.armed,
             position_valid=valid, flying=not st.on_ground, heading=st.heading,  # ATTITUDE.yaw
+            roll=st.bank,
         )
 
     def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick, alive: list[_Agent]) -> None:

@@ -699,8 +699,14 @@ def test_command_never_leaves_the_envelope(env, link, ax, ay, speed, heading, ai
     if abs(w) < math.pi - 1e-6:
         assert change == pytest.approx(-w, abs=1e-9)
     a_t = ax * tx + ay * ty
-    expected = min(max(airspeed + a_t * link.tau_speed, env.airspeed_min), env.airspeed_max)
+    # A turn the bank limit cannot give is had by flying slower, at the same turn rate.
+    a_max = G * math.tan(math.radians(env.max_bank_deg))
+    cap = V * a_max / abs(a_n) if abs(a_n) > a_max else math.inf
+    expected = min(max(min(airspeed + a_t * link.tau_speed, cap), env.airspeed_min), env.airspeed_max)
     assert cmd.airspeed == pytest.approx(expected, rel=1e-12)
+    # The roll for a_n, right wing down for a clockwise (negative a_n) turn, within the bank limit.
+    bank = math.radians(env.max_bank_deg)
+    assert cmd.roll == pytest.approx(min(max(-math.atan(a_n / G), -bank), bank), abs=1e-12)
 
 
 @settings(max_examples=100, deadline=None)
@@ -826,3 +832,25 @@ def test_command_budget_below_one_command_per_second_still_sends():
     link = AutopilotLink(max_commands_per_s=0.5)
     sent = run_budget(CommandBudget(link), lambda i, t: GuidedCommand(15.0 + i % 2, 10.0 * (i % 7), 6.0, 80.0))
     assert 0.9 * 0.5 * 60 <= len(sent) <= 0.5 * 61
+
+
+def test_turn_efficiency_learns_a_slipping_airframe() -> None:
+    """A steady 25 deg turn that gives 0.73 of g·tan(bank), as ArduPlane SITL's plane does."""
+    from onboard.commands import TurnEfficiency
+
+    est = TurnEfficiency()
+    V, bank, true_eff = 15.3, math.radians(25.0), 0.73
+    rate = true_eff * G * math.tan(bank) / V
+    heading = 0.0
+    for i in range(600):  # 60 s at 10 Hz
+        est.update(i * 0.1, heading, bank, V)
+        heading = (heading + rate * 0.1 + math.pi) % (2 * math.pi) - math.pi
+    assert est.value == pytest.approx(true_eff, abs=0.01)
+    # Wings level says nothing; a sample beyond the bounds is clipped.
+    before = est.value
+    est.update(61.0, heading, 0.0, V)
+    assert est.value == before
+    for i in range(600):
+        est.update(61.1 + i * 0.1, heading, bank, V)
+        heading = (heading + 5 * rate * 0.1 + math.pi) % (2 * math.pi) - math.pi
+    assert est.value <= est.hi + 1e-12

@@ -1,0 +1,54 @@
+"""The paper's whole mission on real ArduPlane SITL (ArduPilot's own firmware), judged from
+ArduPlane's GLOBAL_POSITION_INT on SERIAL1, not from the daemons' logs.
+
+This tier runs only where an ArduPlane SITL binary is named by $VLSWARM_ARDUPLANE (`.ci/run`
+sets it to ../shared/ardupilot/arduplane when that exists); elsewhere it says why it skips.
+Each run is the `vl-sitl demo --arduplane` a user would type: three instances in a
+loopback-only network namespace, three vl-onboard, Zenoh, vl-gcs go.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sitl.arduplane import ENV_BINARY
+
+ROOT = Path(__file__).resolve().parents[2]
+BINARY = os.environ.get(ENV_BINARY)
+
+pytestmark = [
+    pytest.mark.arduplane,
+    pytest.mark.skipif(not BINARY, reason=f"no ArduPlane SITL: set ${ENV_BINARY} to its binary to run this tier"),
+]
+
+
+def _fly(out: Path, speedup: float) -> dict:
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl.cli", "demo", "--arduplane", str(BINARY), "--speedup", f"{speedup:g}",
+         "--out", str(out), "--timeout", "1200"],
+        capture_output=True, text=True, timeout=1500 / speedup + 300, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-3000:]
+    return json.loads((out / "report.json").read_text())
+
+
+@pytest.mark.parametrize("speedup", [3.0])
+def test_paper_mission_on_arduplane(tmp_path: Path, speedup: float) -> None:
+    rep = _fly(tmp_path / "run", speedup)
+    assert rep["completed"]
+    tr = rep["transitions"]
+    assert tr["1"] < tr["2"] < tr["3"] < tr["4"]
+    f = rep["formation"]["pair_error_m"]
+    assert f["p95"] <= 3.0, f
+    assert rep["min_separation_m"] >= 10.0
+    # Every daemon lived to the end and was not refused command after command.
+    for k in (1, 2, 3):
+        d = json.loads((tmp_path / "run" / "logs" / f"daemon-{k}.json").read_text())
+        assert d["ticks"] > 0
+        assert sum(d["command_nacks"].values()) <= 30, d["command_nacks"]
