@@ -280,6 +280,12 @@ def accelerations(
         j, theta_d = constraint
         pull = g.K_thetad * np.sin(theta[j] - theta_d) / rs
         u_th = u_th - (np.where(idx == j, pull, 0.0) if idx.size != 1 else (float(pull) if k == j else 0.0))
+    # At the VL itself theta is atan2(0, 0): the tangential direction, and with it every
+    # u_theta term (the phase constraint's pull most of all: a constant K_thetad/R_MIN towards
+    # an arbitrary side), has no meaning. Fading u_theta by r/R_MIN below R_MIN makes the law
+    # continuous at r = 0, where an agent alone (r0 = 0) sits: it then flies the VL's own
+    # acceleration. r/rs is exactly 1.0 from R_MIN on, so nothing else changes.
+    u_th = u_th * (r / rs)
     c, s = cos(th), sin(th)
     A = np.asarray(A_vl, dtype=float)
     out = np.empty((idx.size, 2))

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from onboard.coordination import Array, PlainGains, accelerations
+from onboard.mission import Mission
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,3 +114,61 @@ def route_progress(vl_pos: ArrayLike, waypoints: list[tuple[float, float]] | tup
     if math.hypot(vl_pos[0] - wp[0], vl_pos[1] - wp[1]) <= acceptance_radius:
         index += 1
     return RouteProgress(index, index >= n)
+
+
+# ---------------------------------------------------------------------------------------------
+# The mission area: where a flight of this mission has any business being
+
+
+@dataclass(frozen=True, slots=True)
+class MissionArea:
+    """A union of discs (centre, radius) and of legs ``width`` wide either side, in ENU metres.
+
+    ``distance`` is 0 inside and the horizontal distance to the nearest part outside; the
+    confinement check bounds it by the aircraft's turn radius plus a stated margin.
+    """
+
+    discs: Array  # (D, 3): east, north, radius
+    segments: Array  # (S, 4): east, north of the start, east, north of the end
+    width: float = 0.0
+
+    def distance(self, points: ArrayLike) -> Array:
+        """Distance (m) of each horizontal point (K, 2) from the area; 0 inside."""
+        P = np.asarray(points, dtype=float).reshape(-1, 2)
+        best = np.full(len(P), np.inf)
+        if len(self.discs):
+            c, rad = self.discs[:, :2], self.discs[:, 2]
+            d = np.hypot(P[:, None, 0] - c[None, :, 0], P[:, None, 1] - c[None, :, 1]) - rad[None, :]
+            best = np.minimum(best, d.min(axis=1))
+        if len(self.segments):
+            a, b = self.segments[:, :2], self.segments[:, 2:]
+            ab = b - a
+            L2 = np.maximum((ab * ab).sum(axis=1), 1e-12)
+            ap = P[:, None, :] - a[None, :, :]
+            u = np.clip((ap * ab[None, :, :]).sum(axis=2) / L2[None, :], 0.0, 1.0)
+            q = ap - u[:, :, None] * ab[None, :, :]
+            best = np.minimum(best, np.hypot(q[..., 0], q[..., 1]).min(axis=1) - self.width)
+        return np.maximum(best, 0.0)
+
+
+def mission_area(mission: Mission) -> MissionArea:
+    """The area of ``mission``: the waiting disc (X_c, R0), WP0, the legs X_d -> WP1 -> ... ->
+    WPn, and a disc of R0 about every waypoint (the team circles the last at the end; a lone
+    survivor under safety.lone = "hold" circles the one it was flying to).
+
+    Everything is widened by the r0 of the whole team's formation (Table I), the largest any
+    part of it flies about its VL.
+    """
+    w = mission.waiting
+    wps = [p.as_tuple() for p in mission.route.waypoints]
+    xd = departure_point(w.center.as_tuple(), w.R0, w.direction, wps[0])
+    r0 = mission.formation_radius(mission.team.n)
+    discs = [(w.center.east, w.center.north, w.R0 + r0), (w.wp0.east, w.wp0.north, r0)]
+    discs += [(e, n, w.R0 + r0) for e, n in wps]
+    legs = [(float(xd[0]), float(xd[1]), *wps[0])] + [(*a, *b) for a, b in zip(wps[:-1], wps[1:], strict=True)]
+    return MissionArea(np.array(discs, dtype=float), np.array(legs, dtype=float).reshape(-1, 4), r0)
+
+
+def turn_radius(speed: float, max_lateral_accel: float) -> float:
+    """Radius (m) of a coordinated turn at ``speed`` at the bank limit: V²/(g·tan(bank))."""
+    return speed * speed / max_lateral_accel

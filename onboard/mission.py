@@ -155,13 +155,31 @@ class Gains:
     vl_max_accel: float = 100.0  # m/s², cap on the VL's acceleration on the route
 
 
+LONE_BEHAVIOURS = ("route", "hold")
+
+
 @dataclass(frozen=True, slots=True)
 class Safety:
-    """Anti-collision by an artificial potential on 3-D distance (Section III-B)."""
+    """Anti-collision (Section III-B) and what a team reduced to one aircraft does.
 
-    radius: float = 15.0  # active only inside this 3-D distance
+    The potential acts on horizontal distance between aircraft less than ``vertical_margin``
+    apart in altitude (altitude holds are good to a few metres, not to zero: two layers closer
+    than that are one layer); pairs farther apart vertically are left to their layers. It is
+    evaluated at the horizontal closest approach within ``horizon_s`` on the current relative
+    velocity, so that two aircraft on a collision course turn before they are inside ``radius``.
+
+    ``lone``: a survivor alone in Phases 2-4 either flies on as its own virtual leader
+    ("route": the waiting circle in Phase 3, the waypoints in Phase 4, then circles the last
+    one) or stops the mission ("hold": circles the waiting circle with the Phase 1 law in
+    Phases 2-3, and the waypoint it was flying to in Phase 4), until an operator's command.
+    """
+
+    radius: float = 15.0  # active only inside this horizontal distance
     gain: float = 60.0
     min_separation: float = 8.0  # the safety distance a flight is judged against
+    vertical_margin: float = 10.0  # m: pairs closer than this in altitude are judged horizontally
+    horizon_s: float = 4.0  # s of look-ahead to the closest approach; 0: the present distance
+    lone: str = "route"
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,6 +193,9 @@ class Transitions:
     xd_tol_deg: float = 10.0  # VL within this arc of X_d
     formation_tol: float = 2.0  # |r - r0| of every member before leaving at X_d, m (settled formation)
     filter_s: float = 2.0  # s, low-pass on the criteria so that GPS noise does not reset a dwell
+    # Phase 2 brings every aircraft to one phase on the waiting circle: on one layer that is a
+    # collision. false: `go` leads from the Phase 1 splay straight to the formation (Phase 3).
+    synchronise: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -380,14 +401,26 @@ def _build(doc: dict[str, Any]) -> Mission:
         if getattr(gains, g) <= 0:
             raise MissionError(f"gains.{g} = {getattr(gains, g)}: must be positive (Theorem 2.2)")
     safety = _dataclass(Safety, doc.get("safety", {}), "safety")
-    _positive(safety, "safety", ("radius", "gain", "min_separation"))
+    _positive(safety, "safety", ("radius", "gain", "min_separation", "vertical_margin"))
+    if safety.horizon_s < 0:
+        raise MissionError(f"safety.horizon_s = {safety.horizon_s}: must not be negative")
+    if safety.lone not in LONE_BEHAVIOURS:
+        raise MissionError(f"safety.lone = {safety.lone!r}: one of {', '.join(map(repr, LONE_BEHAVIOURS))}")
     if safety.min_separation >= safety.radius:
         raise MissionError(
             f"safety.min_separation = {safety.min_separation}: must be below safety.radius = "
             f"{safety.radius}, where anti-collision starts acting"
         )
     transitions = _dataclass(Transitions, doc.get("transitions", {}), "transitions")
-    _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions)))
+    _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions) if f.name != "synchronise"))
+    if team.n > 1 and transitions.synchronise and altitudes.step < safety.vertical_margin:
+        raise MissionError(
+            f"altitudes.step = {altitudes.step:g}: below safety.vertical_margin = "
+            f"{safety.vertical_margin:g}, the aircraft share one layer, where Phase 2 (every "
+            "aircraft synchronised to one phase on the waiting circle) is a collision; set "
+            f"altitudes.step >= {safety.vertical_margin:g}, or transitions.synchronise = false "
+            "to go from the Phase 1 splay straight to the formation"
+        )
     autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
     _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
     peers = _dataclass(PeerSettings, doc.get("peers", {}), "peers")
@@ -453,6 +486,10 @@ def _dataclass(cls: type, t: Any, where: str) -> Any:
         if isinstance(default, bool):
             if not isinstance(v, bool):
                 raise MissionError(f"{where}.{k} = {v!r}: expected true or false")
+            kwargs[k] = v
+        elif isinstance(default, str):
+            if not isinstance(v, str):
+                raise MissionError(f"{where}.{k} = {v!r}: expected a string")
             kwargs[k] = v
         elif k == "constraint_bearing_deg" and v is False:
             kwargs[k] = None  # `false` disables the phase constraint

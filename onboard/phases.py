@@ -147,8 +147,10 @@ class Setting:
     r0: float
     omega0: float
     vl: str  # "beacon" (X_c) or "centroid" (Eq. 8)
-    vl_motion: str  # "none", "circling" or "waypoints"
+    vl_motion: str  # "none", "circling", "waypoints" or "hold" (circle the waypoint flown to)
     constraint: tuple[int, float] | None  # (sysid j, theta_d) of Corollary 2.4
+    # Alone in Phases 2-4 under safety.lone = "hold": no criterion of its own moves it on.
+    holding: bool = False
 
     @property
     def N(self) -> int:
@@ -243,6 +245,7 @@ class PhaseManager:
     # None: the mission's V0 = |omega0|·R0.
     ground_speed: float | None = None
     _last_setting: tuple[tuple[int, float | None], Setting] | None = field(default=None, repr=False)
+    _alone: bool = field(default=False, repr=False)
 
     def _V0(self) -> float:
         return self.mission.V0 if self.ground_speed is None else self.ground_speed
@@ -321,6 +324,13 @@ class PhaseManager:
             )
         if self.phase >= Phase.WAIT and not members.sysid.size:
             flags |= _ALONE
+        alone = self.phase >= Phase.TRANSITION and v.setting.N == 1
+        if alone != self._alone:
+            self._alone = alone
+            if alone:
+                events.append(f"alone in phase {self.phase}: " + (
+                    "holds (safety.lone = hold)" if v.setting.holding
+                    else "flies on as its own virtual leader (safety.lone = route)"))
         flags |= min(self.wp_index, 255) << WP_SHIFT
         return Decision(
             phase=self.phase, epoch=self.epoch, flags=int(flags), wp_index=self.wp_index,
@@ -396,6 +406,13 @@ class PhaseManager:
             tm.ready_since = _held(tm.ready_since, ok, now)
             if ok and now - tm.ready_since >= t.dwell_s:
                 flags |= _READY
+        if setting.holding:
+            return flags
+        if self.phase == Phase.TRANSITION and not t.synchronise:
+            # One layer (mission.py): no synchronisation, the splay goes straight to formation.
+            flags |= _SYNCED
+            if not behind():
+                self._enter(Phase.FORMATION, events, "synchronisation skipped (transitions.synchronise = false)")
         elif self.phase == Phase.TRANSITION:
             ok = f["max_r"] <= t.radius_tol and f["spread"] <= math.radians(t.sync_spread_deg)
             tm.synced_since = _held(tm.synced_since, ok, now)
@@ -429,15 +446,25 @@ class PhaseManager:
         m = self.mission
         N = len(members)
         constraint = None
-        if self.phase >= Phase.FORMATION and m.formation.theta_d is not None:
+        # Corollary 2.4 pins a member's phase about the VL: a team of one has no phase (it is
+        # its own VL, r = 0), and its pull there once flew a lone survivor north at full speed.
+        if self.phase >= Phase.FORMATION and m.formation.theta_d is not None and N > 1:
             constraint = (members[0], m.formation.theta_d)
-        if self.phase <= Phase.WAIT:
+        splay = not m.transitions.synchronise and self.phase == Phase.TRANSITION
+        if N == 1 and self.phase >= Phase.TRANSITION and m.safety.lone == "hold":
+            if self.phase == Phase.MISSION:
+                return Setting(self.phase, tuple(members), 1, 0.0, 0.0, "centroid", "hold", None, True)
+            return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
+                           "beacon", "none", None, True)
+        if self.phase <= Phase.WAIT or splay:
             M = m.waiting.M if (m.waiting.M and N % m.waiting.M == 0) else N
             return Setting(self.phase, tuple(members), M, m.waiting.R0, self._omega0(),
                            "beacon", "none", None)
         if self.phase == Phase.TRANSITION:
             return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
                            "beacon", "none", None)
+        # A team of one (safety.lone = "route") is the centroid of itself: r = r0 = 0, and the
+        # law reduces to the VL's guidance u_d, which it then flies.
         motion = "circling" if self.phase == Phase.FORMATION else "waypoints"
         return Setting(self.phase, tuple(members), N, m.formation_radius(N), 0.0, "centroid",
                        motion, constraint)
@@ -452,6 +479,12 @@ class PhaseManager:
             u_d = guidance.circling_acceleration(
                 pos, vel, m.waiting.center.as_tuple(), m.waiting.R0, self._omega0(),
                 g.K_vl_r, g.K_vl_v,
+            )
+        elif s.vl_motion == "hold":
+            wps = m.route.waypoints
+            u_d = guidance.circling_acceleration(
+                pos, vel, wps[min(self.wp_index, len(wps) - 1)].as_tuple(), m.waiting.R0, self._omega0(),
+                g.K_vl_r, g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
             )
         else:
             wps = m.route.waypoints

@@ -64,11 +64,15 @@ def main(args: argparse.Namespace) -> int:
     rec.wall_s = time.perf_counter() - t0
     rep = rec.write(args.out)
     f = rep["formation"]["pair_error_m"]
+    hsep = rep["min_separation_horizontal_m"]
+    ended = "completed" if rep["completed"] else "held (a lone survivor circles)" if rep["held"] else "NOT completed"
     print(
-        f"{'completed' if rep['completed'] else 'NOT completed'}: {rep['sim_s']:.0f} s simulated in "
+        f"{ended}: {rep['sim_s']:.0f} s simulated in "
         f"{rep['wall_s']:.1f} s; phases entered at {rep['transitions']}; phase-4 pair error "
-        f"p95 {f['p95']:.2f} m; min separation {rep['min_separation_m']:.1f} m -> {args.out}"
+        f"p95 {f['p95']:.2f} m; min separation {rep['min_separation_m']:.1f} m (horizontal, within "
+        f"{mission.safety.vertical_margin:g} m of altitude: {'none' if hsep is None else f'{hsep:.1f} m'}); "
+        f"max excursion {rep['excursion_m']['max_m']:.1f} m -> {args.out}"
     )
-    return 0 if rep["completed"] else 1
+    return 0 if rep["completed"] or rep["held"] else 1
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pymap3d
 
+from onboard.guidance import mission_area, turn_radius
 from onboard.mission import Mission
 from onboard.ticklog import TICK_COLUMNS, tick_row
 from protocol.errors import REASONS
@@ -62,6 +63,7 @@ class FlightRecord:
     counters: Counter = field(default_factory=Counter)
     rejected: dict[str, int] = field(default_factory=lambda: {"decode": 0, "auth": 0, "replay": 0, "stale": 0})
     completed: bool = False
+    held: bool = False  # ended with every live agent alone and holding (safety.lone = "hold")
     sim_s: float = 0.0
     wall_s: float = 0.0
 
@@ -88,9 +90,10 @@ class FlightRecord:
     def count(self, what: str) -> None:
         self.counters[what] += 1
 
-    def finish(self, now: float, completed: bool) -> None:
+    def finish(self, now: float, completed: bool, held: bool = False) -> None:
         self.sim_s = now
         self.completed = completed
+        self.held = held
 
     # ------------------------------------------------------------------ derived figures
     def positions(self) -> tuple[np.ndarray, np.ndarray]:
@@ -133,9 +136,16 @@ class FlightRecord:
             radii.append(radius_errors(Q, self.mission.formation_radius(len(Q))))
         return np.array(times), pairs, radii
 
-    def min_separation(self) -> float:
+    def min_separation(self, horizontal: bool = False) -> float:
+        """Least distance (m) between two live airborne aircraft: 3-D, or ``horizontal``.
+
+        The horizontal figure is the one that matters between aircraft a few metres apart in
+        altitude (altitude holds are not exact); pairs at least safety.vertical_margin apart
+        vertically are left out of it, as the anti-collision leaves them.
+        """
         t, P = self.positions()
         best = math.inf
+        margin = self.mission.safety.vertical_margin
         for i in range(len(t)):
             alive = P[i, :, 3] > 0.5
             Q = P[i, alive, :3]
@@ -143,10 +153,36 @@ class FlightRecord:
             Q = Q[airborne]
             if len(Q) < 2:
                 continue
-            D = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=2)
+            diff = Q[:, None, :] - Q[None, :, :]
+            if horizontal:
+                D = np.hypot(diff[..., 0], diff[..., 1])
+                D[np.abs(diff[..., 2]) >= margin] = np.inf
+            else:
+                D = np.linalg.norm(diff, axis=2)
             D[np.diag_indices(len(Q))] = np.inf
             best = min(best, float(D.min()))
         return best
+
+    def excursion(self) -> dict[str, float]:
+        """How far any aircraft strayed from the mission area (onboard.guidance.mission_area).
+
+        From the tick an agent entered Phase 1 (the take-off roll and climb are the
+        autopilot's, from the field), while it is alive: the largest distance (m), and the
+        turn radius at the envelope's maximum airspeed it is judged against.
+        """
+        t, P = self.positions()
+        area = mission_area(self.mission)
+        sysids = self.mission.team.sysids
+        worst = 0.0
+        for k, s in enumerate(sysids):
+            entered = [pt for (ph, pt) in self.phases.get(s, []) if ph >= 1]
+            if not entered or not len(t):
+                continue
+            sel = (t >= entered[0]) & (P[:, k, 3] > 0.5)
+            if sel.any():
+                worst = max(worst, float(area.distance(P[sel, k, :2]).max()))
+        e = self.mission.envelope
+        return {"max_m": worst, "turn_radius_m": turn_radius(e.airspeed_max, e.max_lateral_accel)}
 
     def report(self) -> dict[str, Any]:
         tr = self.transitions()
@@ -172,6 +208,9 @@ class FlightRecord:
             "transitions": tr,
             "formation": formation,
             "min_separation_m": self.min_separation(),
+            "min_separation_horizontal_m": _finite(self.min_separation(horizontal=True)),
+            "excursion_m": self.excursion(),
+            "held": bool(self.held),
             "potential": potential,
             "rejected": dict(self.rejected),
             "bus": dict(self.counters),
@@ -277,6 +316,11 @@ def geometry(mission: Mission, n: int) -> dict[str, Any]:
         "safety_m": m.safety.min_separation,
         "sysids": list(m.team.sysids),
     }
+
+
+def _finite(x: float) -> float | None:
+    """``x``, or None (JSON null) where no pair was ever close enough vertically to count."""
+    return x if math.isfinite(x) else None
 
 
 def _json_default(x: Any) -> Any:

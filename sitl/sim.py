@@ -38,6 +38,7 @@ class SimConfig:
     abort_in_phase: int | None = None  # the operator aborts once, 10 s after the team entered this phase
     max_time: float = 1500.0
     tail_s: float = 10.0  # flown after the route is complete
+    hold_s: float = 120.0  # flown with every live agent alone and holding (safety.lone = "hold")
 
 
 @dataclass(eq=False)
@@ -137,6 +138,7 @@ class Simulation:
         cfg = self.cfg
         steps = int(cfg.max_time / TICK)
         done_at: float | None = None
+        held_at: float | None = None
         for i in range(1, steps + 1):
             now = i * TICK
             for a in self.agents:
@@ -184,7 +186,15 @@ class Simulation:
                 done_at = done_at if done_at is not None else now
                 if now - done_at >= cfg.tail_s:
                     break
-        self.record.finish(now, completed=done_at is not None)
+            # A lone survivor that holds has ended the mission its own way: until an operator
+            # acts it circles for ever, so a while of it is the whole story.
+            if live and all(a.last and a.last.decision.setting.holding for a in live):
+                held_at = held_at if held_at is not None else now
+                if now - held_at >= cfg.hold_s:
+                    break
+            else:
+                held_at = None
+        self.record.finish(now, completed=done_at is not None, held=held_at is not None)
         return self.record
 
     def _own(self, a: _Agent, now: float) -> OwnState:
