@@ -147,10 +147,11 @@ class Setting:
     r0: float
     omega0: float
     vl: str  # "beacon" (X_c) or "centroid" (Eq. 8)
-    vl_motion: str  # "none", "circling", "waypoints" or "hold" (circle the waypoint flown to)
+    vl_motion: str  # "none", "circling" or "waypoints"
     constraint: tuple[int, float] | None  # (sysid j, theta_d) of Corollary 2.4
     # Alone in Phases 2-4 under safety.lone = "hold": no criterion of its own moves it on.
     holding: bool = False
+    center: tuple[float, float] | None = None  # the beacon, if not X_c (a lone agent's circle)
 
     @property
     def N(self) -> int:
@@ -244,7 +245,7 @@ class PhaseManager:
     # The nominal ground speed of Table I, set by the core for the wind (onboard/wind.py);
     # None: the mission's V0 = |omega0|·R0.
     ground_speed: float | None = None
-    _last_setting: tuple[tuple[int, float | None], Setting] | None = field(default=None, repr=False)
+    _last_setting: tuple[tuple[int, float | None, int], Setting] | None = field(default=None, repr=False)
     _alone: bool = field(default=False, repr=False)
 
     def _V0(self) -> float:
@@ -369,7 +370,7 @@ class PhaseManager:
 
     def _setting_of(self, members: list[int]) -> Setting:
         """setting(members), the last one again while neither the team nor Table I changed."""
-        key = (self.phase, self.ground_speed)
+        key = (self.phase, self.ground_speed, self.wp_index)
         last = self._last_setting
         if last is not None and last[0] == key and last[1].members == tuple(members):
             return last[1]
@@ -421,12 +422,14 @@ class PhaseManager:
                 if not behind():
                     self._enter(Phase.FORMATION, events, "synchronized")
         elif self.phase == Phase.FORMATION:
-            ok = bool(f["max_r"] <= t.formation_tol and flags & _PATTERN)
+            # Alone, the agent is the team's VL, on the waiting circle by the Phase 1 law.
+            lone = setting.N == 1
+            ok = bool(f["max_r"] <= (t.radius_tol if lone else t.formation_tol) and flags & _PATTERN)
             tm.formed_since = _held(tm.formed_since, ok, now)
             if ok and now - tm.formed_since >= t.dwell_s:
                 flags |= _FORMED
-                arc = guidance.arc_to(m.waiting.center.as_tuple(), v.vl.pos, self._x_d,
-                                      m.waiting.direction)
+                arc = guidance.arc_to(m.waiting.center.as_tuple(), v.X[k] if lone else v.vl.pos,
+                                      self._x_d, m.waiting.direction)
                 if min(arc, 2 * math.pi - arc) <= math.radians(t.xd_tol_deg) and not behind():
                     self._enter(Phase.MISSION, events, "formation at X_d")
         elif self.phase == Phase.MISSION:
@@ -451,11 +454,20 @@ class PhaseManager:
         if self.phase >= Phase.FORMATION and m.formation.theta_d is not None and N > 1:
             constraint = (members[0], m.formation.theta_d)
         splay = not m.transitions.synchronise and self.phase == Phase.TRANSITION
-        if N == 1 and self.phase >= Phase.TRANSITION and m.safety.lone == "hold":
-            if self.phase == Phase.MISSION:
-                return Setting(self.phase, tuple(members), 1, 0.0, 0.0, "centroid", "hold", None, True)
+        if N == 1 and self.phase >= Phase.TRANSITION:
+            # A team of one is the centroid of itself (r = r0 = 0): the law reduces to the VL's
+            # guidance u_d, which it flies on the route's legs. The VL's circling guidance is
+            # too soft for an aircraft (capped at the steady circle's own need, it loops 90 m
+            # wide): a lone agent circles with the Phase 1 law about the circle's centre.
+            hold = m.safety.lone == "hold"
+            wps = m.route.waypoints
+            if self.phase == Phase.MISSION and not hold and self.wp_index < len(wps):
+                return Setting(self.phase, tuple(members), 1, 0.0, 0.0, "centroid", "waypoints", None)
+            centre = None  # X_c: the waiting circle in Phases 2-3
+            if self.phase == Phase.MISSION:  # the waypoint flown to under "hold", else the last
+                centre = wps[min(self.wp_index, len(wps) - 1)].as_tuple()
             return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
-                           "beacon", "none", None, True)
+                           "beacon", "none", None, hold, centre)
         if self.phase <= Phase.WAIT or splay:
             M = m.waiting.M if (m.waiting.M and N % m.waiting.M == 0) else N
             return Setting(self.phase, tuple(members), M, m.waiting.R0, self._omega0(),
@@ -472,19 +484,13 @@ class PhaseManager:
     def _virtual_leader(self, s: Setting, X: np.ndarray, V: np.ndarray) -> guidance.VirtualLeader:
         m = self.mission
         if s.vl == "beacon":
-            return self._beacon
+            return self._beacon if s.center is None else guidance.beacon(s.center)
         pos, vel = co.centre_of_mass(X, V)
         g = m.gains
         if s.vl_motion == "circling":
             u_d = guidance.circling_acceleration(
                 pos, vel, m.waiting.center.as_tuple(), m.waiting.R0, self._omega0(),
                 g.K_vl_r, g.K_vl_v,
-            )
-        elif s.vl_motion == "hold":
-            wps = m.route.waypoints
-            u_d = guidance.circling_acceleration(
-                pos, vel, wps[min(self.wp_index, len(wps) - 1)].as_tuple(), m.waiting.R0, self._omega0(),
-                g.K_vl_r, g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
             )
         else:
             wps = m.route.waypoints
