@@ -56,6 +56,37 @@ def circling_acceleration(
     return u * (a_max / n) if n > a_max else u
 
 
+def orbit_acceleration(
+    pos: ArrayLike, vel: ArrayLike, center: ArrayLike, R0: float, direction: float, V0: float,
+    K_v: float, a_max: float = float("inf"),
+) -> Array:
+    """u_d of the route's end: hold the circle (center, R0) at speed V0 by a vector field.
+
+    The desired velocity is V0 along the circle's tangent, turned inwards by
+    atan((r - R0)/R0) (45 deg at R0 beyond the circle, 90 deg far out): it never asks for
+    less than V0, so the formation's members are not pinned at the airspeed floor, and the
+    turn it needs on the circle, V0²/R0, is fed forward, so that ``a_max`` near that steady
+    need still leaves room to correct. circling_acceleration with its cap at the steady
+    need wandered 60-125 m outside the circle for as long as the team circled there.
+    """
+    p = np.asarray(pos, dtype=float)
+    v = np.asarray(vel, dtype=float)
+    rel = p - np.asarray(center, dtype=float)
+    r = float(np.hypot(rel[0], rel[1]))
+    if r < 1e-6:
+        e_r = np.array([1.0, 0.0])
+    else:
+        e_r = rel / r
+    e_t = direction * np.array([-e_r[1], e_r[0]])
+    chi = math.atan((r - R0) / R0)
+    desired = V0 * (math.cos(chi) * e_t - math.sin(chi) * e_r)
+    # The turn at the circle's rate V0/R0, whatever the speed: perpendicular to the velocity.
+    ff = direction * (V0 / R0) * np.array([-v[1], v[0]])
+    u = ff + K_v * (desired - v)
+    n = float(np.hypot(u[0], u[1]))
+    return u * (a_max / n) if n > a_max else u
+
+
 def waypoint_acceleration(pos: ArrayLike, vel: ArrayLike, target: ArrayLike, V0: float,
                           K_v: float, a_max: float = float("inf")) -> Array:
     """u_d of Phase 4: steer the VL's velocity to V0 towards the target waypoint.

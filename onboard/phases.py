@@ -499,12 +499,13 @@ class PhaseManager:
                     pos, vel, wps[self.wp_index].as_tuple(), self._V0(), g.K_vl_v, g.vl_max_accel
                 )
             else:  # route flown: the team circles the last waypoint in formation
-                # Capped at the steady circle's own need V0·|omega0|: from within the acceptance
-                # radius of the centre the law asks for braking below the airspeed floor, and
-                # members pinned at the floor cannot keep station.
-                u_d = guidance.circling_acceleration(
-                    pos, vel, wps[-1].as_tuple(), m.waiting.R0, self._omega0(),
-                    g.K_vl_r, g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
+                # A vector field at V0 with the circle's turn fed forward: the law (3) guidance
+                # asks for braking below the airspeed floor from within the acceptance radius,
+                # and capped at the steady need V0·|omega0| it wandered 125 m off the circle;
+                # with the turn fed forward that cap leaves room to correct.
+                u_d = guidance.orbit_acceleration(
+                    pos, vel, wps[-1].as_tuple(), m.waiting.R0, m.waiting.direction, self._V0(),
+                    g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
                 )
         return guidance.VirtualLeader(pos, vel, u_d)
 
