@@ -219,11 +219,15 @@ class AgentCore:
             acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
                              V0, m.autopilot.tau_course)
         if d.peer_pos is not None:
-            others = d.peer_pos
+            others, others_vel = d.peer_pos, d.peer_vel
         else:
-            others = np.array([extrapolated(p) for p in live_peers(peers, self.sysid, m.peers.timeout)])
+            live = live_peers(peers, self.sysid, m.peers.timeout)
+            others = np.array([extrapolated(p) for p in live])
+            others_vel = np.array([p.kin.vel for p in live])
+        sf = m.safety
         avoid = (
-            avoidance_acceleration(own.pos, others, m.safety.radius, m.safety.gain)
+            avoidance_acceleration(own.pos, others, sf.radius, sf.gain, vertical_margin=sf.vertical_margin,
+                                   own_vel=own.vel, others_vel=others_vel, horizon=sf.horizon_s)
             if len(others) else zero
         )
         total = acc + avoid

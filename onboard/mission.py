@@ -175,10 +175,13 @@ class Safety:
     """
 
     radius: float = 15.0  # active only inside this horizontal distance
-    gain: float = 60.0
+    # 60 pushed 0.06 m/s² at 8 m: two fixed wings on a collision course met within 1 m. 3000
+    # gives 2.7 m/s² there (40 % of the bank limit's turn) and kept >= 9.4 m in the crossings
+    # of tests/sim/test_sim_safety.py.
+    gain: float = 3000.0
     min_separation: float = 8.0  # the safety distance a flight is judged against
     vertical_margin: float = 10.0  # m: pairs closer than this in altitude are judged horizontally
-    horizon_s: float = 4.0  # s of look-ahead to the closest approach; 0: the present distance
+    horizon_s: float = 5.0  # s of look-ahead to the closest approach; 0: the present distance
     lone: str = "route"
 
 

@@ -177,6 +177,7 @@ class Decision:
     polar: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     order: np.ndarray | None = None
     peer_pos: np.ndarray | None = None  # (K, 3) every live peer's position, extrapolated
+    peer_vel: np.ndarray | None = None  # (K, 3) their velocities, in the same order
 
 
 @dataclass(frozen=True, slots=True)
@@ -304,7 +305,7 @@ class PhaseManager:
                 self.wp_index = max(self.wp_index, int(wps.max())) if wps.size else self.wp_index
 
         wait = int(Phase.WAIT)
-        peer_pos = None
+        peer_pos = peer_vel = None
         if self.phase >= wait:
             peer_pos, peer_vel = c.pos[live], c.vel[live]
             sel = phase >= wait
@@ -337,7 +338,7 @@ class PhaseManager:
             phase=self.phase, epoch=self.epoch, flags=int(flags), wp_index=self.wp_index,
             setting=v.setting, vl=v.vl, team_pos=v.X, team_vel=v.V, potential=v.U,
             potential_min=v.U_star, events=tuple(events), polar=v.polar, order=v.p,
-            peer_pos=peer_pos,
+            peer_pos=peer_pos, peer_vel=peer_vel,
         )
 
     def _view(self, own: Kinematics, members: _Members) -> _View:

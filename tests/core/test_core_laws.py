@@ -598,8 +598,10 @@ def phi(d, radius, gain):
 def test_anticollision_is_zero_outside_its_radius():
     own = np.array([0.0, 0.0, 100.0])
     R = 15.0
-    for other in ([15.0, 0.0, 100.0], [20.0, 5.0, 100.0], [3.0, 4.0, 115.5], [0.0, 0.0, 80.0]):
-        np.testing.assert_array_equal(avoidance_acceleration(own, np.array([other]), R, 60.0), [0.0, 0.0])
+    # beyond the radius horizontally, or at least the vertical margin above or below
+    for other in ([15.0, 0.0, 100.0], [20.0, 5.0, 103.0], [3.0, 4.0, 110.0], [0.0, 0.0, 80.0]):
+        np.testing.assert_array_equal(
+            avoidance_acceleration(own, np.array([other]), R, 60.0, vertical_margin=10.0), [0.0, 0.0])
     np.testing.assert_array_equal(avoidance_acceleration(own, np.zeros((0, 3)), R, 60.0), [0.0, 0.0])
 
 
@@ -628,14 +630,16 @@ def test_anticollision_pushes_apart_and_grows_as_the_distance_shrinks():
     assert mags[-1] > 1e3 * mags[0]
 
 
-def test_anticollision_uses_3d_distance_and_sums_over_neighbours():
+def test_anticollision_judges_pairs_within_the_vertical_margin_on_horizontal_distance():
     R, gain = 15.0, 60.0
     own = np.zeros(3)
-    above = np.array([[3.0, 0.0, 10.0]])  # 10.4 m away in 3-D, 3 m horizontally
-    a = avoidance_acceleration(own, above, R, gain)
-    d = math.hypot(3.0, 10.0)
-    assert a[0] == pytest.approx(-gain * (1 / d - 1 / R) / d**2 * 3.0 / d, rel=1e-12)
+    # 9.9 m above, 3 m aside: within the 10 m margin, so judged at 3 m (not 10.4 m in 3-D)
+    a = avoidance_acceleration(own, np.array([[3.0, 0.0, 9.9]]), R, gain, vertical_margin=10.0)
+    assert a[0] == pytest.approx(-gain * (1 / 3.0 - 1 / R) / 9.0, rel=1e-12)
     assert a[1] == 0.0
+    # 10 m above, 1.8 m aside (the paper's stacked layers in Phase 2): left to the layers
+    np.testing.assert_array_equal(
+        avoidance_acceleration(own, np.array([[1.8, 0.0, 10.0]]), R, gain, vertical_margin=10.0), [0.0, 0.0])
     others = np.array([[4.0, 0.0, 0.0], [0.0, -6.0, 0.0], [40.0, 40.0, 0.0]])
     total = avoidance_acceleration(own, others, R, gain)
     parts = sum(avoidance_acceleration(own, o[None, :], R, gain) for o in others)
