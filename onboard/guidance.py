@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -196,7 +197,7 @@ def mission_area(mission: Mission) -> MissionArea:
     r0 = mission.formation_radius(mission.team.n)
     discs = [(w.center.east, w.center.north, w.R0 + r0), (w.wp0.east, w.wp0.north, r0)]
     discs += [(e, n, w.R0 + r0) for e, n in wps]
-    legs = [(float(xd[0]), float(xd[1]), *wps[0])] + [(*a, *b) for a, b in zip(wps[:-1], wps[1:], strict=True)]
+    legs = [(float(xd[0]), float(xd[1]), *wps[0])] + [(*a, *b) for a, b in pairwise(wps)]
     return MissionArea(np.array(discs, dtype=float), np.array(legs, dtype=float).reshape(-1, 4), r0)
 
 
