@@ -149,6 +149,9 @@ class Setting:
     vl: str  # "beacon" (X_c) or "centroid" (Eq. 8)
     vl_motion: str  # "none", "circling" or "waypoints"
     constraint: tuple[int, float] | None  # (sysid j, theta_d) of Corollary 2.4
+    # Alone in Phases 2-4 under safety.lone = "hold": no criterion of its own moves it on.
+    holding: bool = False
+    center: tuple[float, float] | None = None  # the beacon, if not X_c (a lone agent's circle)
 
     @property
     def N(self) -> int:
@@ -174,6 +177,7 @@ class Decision:
     polar: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     order: np.ndarray | None = None
     peer_pos: np.ndarray | None = None  # (K, 3) every live peer's position, extrapolated
+    peer_vel: np.ndarray | None = None  # (K, 3) their velocities, in the same order
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,7 +246,8 @@ class PhaseManager:
     # The nominal ground speed of Table I, set by the core for the wind (onboard/wind.py);
     # None: the mission's V0 = |omega0|·R0.
     ground_speed: float | None = None
-    _last_setting: tuple[tuple[int, float | None], Setting] | None = field(default=None, repr=False)
+    _last_setting: tuple[tuple[int, float | None, int], Setting] | None = field(default=None, repr=False)
+    _alone: bool = field(default=False, repr=False)
 
     def _V0(self) -> float:
         return self.mission.V0 if self.ground_speed is None else self.ground_speed
@@ -300,7 +305,7 @@ class PhaseManager:
                 self.wp_index = max(self.wp_index, int(wps.max())) if wps.size else self.wp_index
 
         wait = int(Phase.WAIT)
-        peer_pos = None
+        peer_pos = peer_vel = None
         if self.phase >= wait:
             peer_pos, peer_vel = c.pos[live], c.vel[live]
             sel = phase >= wait
@@ -321,12 +326,19 @@ class PhaseManager:
             )
         if self.phase >= Phase.WAIT and not members.sysid.size:
             flags |= _ALONE
+        alone = self.phase >= Phase.TRANSITION and v.setting.N == 1
+        if alone != self._alone:
+            self._alone = alone
+            if alone:
+                events.append(f"alone in phase {self.phase}: " + (
+                    "holds (safety.lone = hold)" if v.setting.holding
+                    else "flies on as its own virtual leader (safety.lone = route)"))
         flags |= min(self.wp_index, 255) << WP_SHIFT
         return Decision(
             phase=self.phase, epoch=self.epoch, flags=int(flags), wp_index=self.wp_index,
             setting=v.setting, vl=v.vl, team_pos=v.X, team_vel=v.V, potential=v.U,
             potential_min=v.U_star, events=tuple(events), polar=v.polar, order=v.p,
-            peer_pos=peer_pos,
+            peer_pos=peer_pos, peer_vel=peer_vel,
         )
 
     def _view(self, own: Kinematics, members: _Members) -> _View:
@@ -359,7 +371,7 @@ class PhaseManager:
 
     def _setting_of(self, members: list[int]) -> Setting:
         """setting(members), the last one again while neither the team nor Table I changed."""
-        key = (self.phase, self.ground_speed)
+        key = (self.phase, self.ground_speed, self.wp_index)
         last = self._last_setting
         if last is not None and last[0] == key and last[1].members == tuple(members):
             return last[1]
@@ -396,6 +408,13 @@ class PhaseManager:
             tm.ready_since = _held(tm.ready_since, ok, now)
             if ok and now - tm.ready_since >= t.dwell_s:
                 flags |= _READY
+        if setting.holding:
+            return flags
+        if self.phase == Phase.TRANSITION and not t.synchronise:
+            # One layer (mission.py): no synchronisation, the splay goes straight to formation.
+            flags |= _SYNCED
+            if not behind():
+                self._enter(Phase.FORMATION, events, "synchronisation skipped (transitions.synchronise = false)")
         elif self.phase == Phase.TRANSITION:
             ok = f["max_r"] <= t.radius_tol and f["spread"] <= math.radians(t.sync_spread_deg)
             tm.synced_since = _held(tm.synced_since, ok, now)
@@ -404,12 +423,14 @@ class PhaseManager:
                 if not behind():
                     self._enter(Phase.FORMATION, events, "synchronized")
         elif self.phase == Phase.FORMATION:
-            ok = bool(f["max_r"] <= t.formation_tol and flags & _PATTERN)
+            # Alone, the agent is the team's VL, on the waiting circle by the Phase 1 law.
+            lone = setting.N == 1
+            ok = bool(f["max_r"] <= (t.radius_tol if lone else t.formation_tol) and flags & _PATTERN)
             tm.formed_since = _held(tm.formed_since, ok, now)
             if ok and now - tm.formed_since >= t.dwell_s:
                 flags |= _FORMED
-                arc = guidance.arc_to(m.waiting.center.as_tuple(), v.vl.pos, self._x_d,
-                                      m.waiting.direction)
+                arc = guidance.arc_to(m.waiting.center.as_tuple(), v.X[k] if lone else v.vl.pos,
+                                      self._x_d, m.waiting.direction)
                 if min(arc, 2 * math.pi - arc) <= math.radians(t.xd_tol_deg) and not behind():
                     self._enter(Phase.MISSION, events, "formation at X_d")
         elif self.phase == Phase.MISSION:
@@ -429,15 +450,34 @@ class PhaseManager:
         m = self.mission
         N = len(members)
         constraint = None
-        if self.phase >= Phase.FORMATION and m.formation.theta_d is not None:
+        # Corollary 2.4 pins a member's phase about the VL: a team of one has no phase (it is
+        # its own VL, r = 0), and its pull there once flew a lone survivor north at full speed.
+        if self.phase >= Phase.FORMATION and m.formation.theta_d is not None and N > 1:
             constraint = (members[0], m.formation.theta_d)
-        if self.phase <= Phase.WAIT:
+        splay = not m.transitions.synchronise and self.phase == Phase.TRANSITION
+        if N == 1 and self.phase >= Phase.TRANSITION:
+            # A team of one is the centroid of itself (r = r0 = 0): the law reduces to the VL's
+            # guidance u_d, which it flies on the route's legs. The VL's circling guidance is
+            # too soft for an aircraft (capped at the steady circle's own need, it loops 90 m
+            # wide): a lone agent circles with the Phase 1 law about the circle's centre.
+            hold = m.safety.lone == "hold"
+            wps = m.route.waypoints
+            if self.phase == Phase.MISSION and not hold and self.wp_index < len(wps):
+                return Setting(self.phase, tuple(members), 1, 0.0, 0.0, "centroid", "waypoints", None)
+            centre = None  # X_c: the waiting circle in Phases 2-3
+            if self.phase == Phase.MISSION:  # the waypoint flown to under "hold", else the last
+                centre = wps[min(self.wp_index, len(wps) - 1)].as_tuple()
+            return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
+                           "beacon", "none", None, hold, centre)
+        if self.phase <= Phase.WAIT or splay:
             M = m.waiting.M if (m.waiting.M and N % m.waiting.M == 0) else N
             return Setting(self.phase, tuple(members), M, m.waiting.R0, self._omega0(),
                            "beacon", "none", None)
         if self.phase == Phase.TRANSITION:
             return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
                            "beacon", "none", None)
+        # A team of one (safety.lone = "route") is the centroid of itself: r = r0 = 0, and the
+        # law reduces to the VL's guidance u_d, which it then flies.
         motion = "circling" if self.phase == Phase.FORMATION else "waypoints"
         return Setting(self.phase, tuple(members), N, m.formation_radius(N), 0.0, "centroid",
                        motion, constraint)
@@ -445,7 +485,7 @@ class PhaseManager:
     def _virtual_leader(self, s: Setting, X: np.ndarray, V: np.ndarray) -> guidance.VirtualLeader:
         m = self.mission
         if s.vl == "beacon":
-            return self._beacon
+            return self._beacon if s.center is None else guidance.beacon(s.center)
         pos, vel = co.centre_of_mass(X, V)
         g = m.gains
         if s.vl_motion == "circling":
@@ -460,12 +500,13 @@ class PhaseManager:
                     pos, vel, wps[self.wp_index].as_tuple(), self._V0(), g.K_vl_v, g.vl_max_accel
                 )
             else:  # route flown: the team circles the last waypoint in formation
-                # Capped at the steady circle's own need V0·|omega0|: from within the acceptance
-                # radius of the centre the law asks for braking below the airspeed floor, and
-                # members pinned at the floor cannot keep station.
-                u_d = guidance.circling_acceleration(
-                    pos, vel, wps[-1].as_tuple(), m.waiting.R0, self._omega0(),
-                    g.K_vl_r, g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
+                # A vector field at V0 with the circle's turn fed forward: the law (3) guidance
+                # asks for braking below the airspeed floor from within the acceptance radius,
+                # and capped at the steady need V0·|omega0| it wandered 125 m off the circle;
+                # with the turn fed forward that cap leaves room to correct.
+                u_d = guidance.orbit_acceleration(
+                    pos, vel, wps[-1].as_tuple(), m.waiting.R0, m.waiting.direction, self._V0(),
+                    g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
                 )
         return guidance.VirtualLeader(pos, vel, u_d)
 
