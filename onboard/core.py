@@ -248,6 +248,8 @@ class AgentCore:
             agents=[k], polar_state=d.polar, p=d.order,
         )[0]
         if s.omega0 != 0.0:
+            if m.gains.simplified:
+                acc = _turn_feedforward(acc, d.team_pos[k] - d.vl.pos, d.team_vel[k] - d.vl.vel, s.omega0)
             acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
                              V0, m.autopilot.tau_course)
         if d.peer_pos is not None:
@@ -281,6 +283,25 @@ class AgentCore:
             return m.V0
         e = m.envelope
         return ground_speed(m.V0, self.wind.speed, e.airspeed_min, e.airspeed_max, m.wind.airspeed_margin)
+
+
+def _turn_feedforward(acc: np.ndarray, rel: np.ndarray, vrel: np.ndarray, omega0: float) -> np.ndarray:
+    """The circling feedforward of the simplified law, -|X_k'|·omega0 along e_r (Section IV-B),
+    asked as a turn at omega0 instead: omega0 x X_k', normal to the velocity.
+
+    On the circle the two are the same vector. Off it, the radial one has a component along the
+    velocity, which a fixed wing can only fly as a change of airspeed: on ArduPlane, whose radius
+    breathes by +-1.5 m in every roll, each inward swing of 6 deg asked for +0.7 m/s² along the
+    track (+2 m/s of airspeed) and the aircraft sped up to 20-23 m/s on a 60 m circle flown at
+    15 m/s. The turn at omega0 asks nothing along the track.
+    """
+    r = float(np.hypot(rel[0], rel[1]))
+    if r < 1e-6:
+        return acc
+    speed = float(np.hypot(vrel[0], vrel[1]))
+    radial = -speed * omega0 * rel / r
+    turn = omega0 * np.array([-vrel[1], vrel[0]])
+    return acc - radial + turn
 
 
 def _turn_back(acc: np.ndarray, rel: np.ndarray, vrel: np.ndarray, omega0: float, V0: float,

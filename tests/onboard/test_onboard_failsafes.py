@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 from test_onboard_integration import wait_until
 
+from onboard.mission import load
 from protocol.keys import write_key_file
 from protocol.zconfig import loopback_config_text
 from sitl.autopilot import Mode
@@ -217,3 +218,22 @@ def test_gcs_abort_rtl_reaches_the_autopilot(flight: Flight) -> None:
     t = f.now
     f.wait(lambda: f.now >= t + 5.0, 5.0, "5 s in RTL")
     assert f.mode() == Mode.RTL and f.guided_commands() == cmds
+
+
+def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(flight: Flight) -> None:
+    """The GCS failsafe off (ArduPlane's default): the forced roll lapses 3 s after the daemon
+    dies, and GUIDED goes back to loitering its guided point, WP0 at the aircraft's layer.
+    With the heading hold the daemon used before, the aircraft flew straight on (2.1 -> 4.5 km)."""
+    f = flight
+    f.in_phase_1()
+    f.proc.kill()
+    f.proc.wait(5)
+    t_kill = f.now
+    f.wait(lambda: f.now >= t_kill + 90.0, 95.0, "90 s after the kill", daemon=False)
+    assert f.mode() == Mode.GUIDED and not f.v.ap.failsafe
+    mission = load(MISSION)
+    lat, lon, alt = f.call(f.v.ap.truth)
+    e, n, _ = mission.origin.to_enu(lat, lon, alt)
+    w = mission.waiting
+    d = ((e - w.wp0.east) ** 2 + (n - w.wp0.north) ** 2) ** 0.5
+    assert d <= w.R0 + 25.0, f"{d:.0f} m from WP0 90 s after the daemon died"
