@@ -15,6 +15,7 @@ one millisecond and lets receivers count losses.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -31,12 +32,113 @@ class FreshnessConfig:
     future_ms: int = 500  # tolerated clock skew between two autopilots' clocks
 
 
-class Freshness:
-    """Per-stream last ``(time_ms, seq)`` and the timestamp window."""
+@dataclass(frozen=True)
+class ClockConfig:
+    """Per-sender clock offsets (milliseconds of the receiver's clock unless said otherwise).
 
-    def __init__(self, config: FreshnessConfig | None = None) -> None:
+    ``max_offset_ms``: a sender whose stamps are further than this from our clock is refused
+    (whatever its delay could be, we cannot tell an offset from an age beyond it).
+    ``warn_offset_ms``: an offset worth a warning. ``window_ms``: the envelope's window.
+    ``max_slew``: how fast (ms per ms) the estimate may fall: above the rate difference of two
+    clocks (1 % is a poor crystal; a CPU-starved SITL lags by a few %), and the most an
+    on-path attacker who delays every state can hide of that delay. ``resync_ms``: a sender
+    whose every newer state is refused as stale or future for this long has had its clock (or
+    ours) jump: the estimate restarts from its states.
+    """
+
+    max_offset_ms: int = 10_000
+    warn_offset_ms: int = 1_000
+    window_ms: int = 2_000
+    max_slew: float = 0.05
+    resync_ms: int = 3_000
+
+    def __post_init__(self) -> None:
+        if not (0 < self.warn_offset_ms <= self.max_offset_ms and self.window_ms > 0
+                and self.max_slew >= 0 and self.resync_ms > 0):  # fmt: skip
+            raise ValueError(f"inconsistent clock limits: {self}")
+
+
+class ClockOffset:
+    """One sender's clock offset: the upper envelope of ``x = stamp - now`` at receipt.
+
+    Transport only ever delays a state, so ``x = offset - delay`` and the least delayed state
+    of a window is the best witness of the offset; the envelope (a windowed maximum, i.e. the
+    windowed minimum of the apparent delay) follows it. The estimate rises to the envelope at
+    once (no authentic stamp can be ahead of its sender's clock, so a higher ``x`` is a better
+    witness, never a forgery) and falls at most ``max_slew`` ms per ms (a sender's clock slower
+    than ours; an envelope outlier leaving the window). The age of a state is then
+    ``now - (stamp - offset)``: its delay beyond the best delay seen.
+
+    Pure: ``x`` and ``now`` are arguments. Fed only by :class:`Freshness` with states it
+    accepted (authenticated, newer than the last accepted of the sender, within the window).
+    """
+
+    def __init__(self, config: ClockConfig, x: float, now: float) -> None:
+        self.config = config
+        self.offset = float(x)
+        self.started = now  # receiver's clock at the first state (warm-up: see Freshness)
+        self._t = now
+        self._win: deque[tuple[float, float]] = deque([(now, float(x))])  # (now, x), x decreasing
+
+    def age(self, x: float) -> float:
+        """Age (ms) of a state whose ``stamp - now`` is ``x``: ``offset - x``."""
+        return self.offset - x
+
+    def update(self, x: float, now: float) -> None:
+        """Take one accepted state's ``x`` received at ``now``."""
+        win = self._win
+        while win and win[-1][1] <= x:
+            win.pop()  # never the maximum again while this newer one is in the window
+        win.append((now, float(x)))
+        while now - win[0][0] > self.config.window_ms:
+            win.popleft()  # the newest stays: its time is ``now``
+        env = win[0][1]
+        dt = max(0.0, now - self._t)
+        self.offset = env if env >= self.offset else max(env, self.offset - self.config.max_slew * dt)
+        self._t = now
+
+
+class Freshness:
+    """Per-stream last ``(time_ms, seq)`` and the timestamp window.
+
+    With ``clocks`` (the onboard peer link, the ground station), each sender's clock offset
+    is estimated from its ``learn`` messages (states, 10 Hz) and every message of that sender
+    is judged on the sender's clock brought to ours (:class:`ClockOffset`): a peer whose
+    autopilot clock is seconds off, or runs at another rate, is accepted with its true age.
+    Rules, per sender:
+
+    * ``|stamp - now| > max_offset_ms``: refused (``future`` or ``stale``), counted in
+      :meth:`clock_refusals`; the estimate is never touched.
+    * first state: the estimate starts at its ``x``. For ``window_ms`` after that (warm-up) a
+      state ahead of the estimate raises it whatever the step, so a first state that was a
+      replay (or just late) is corrected by the next genuine one.
+    * then: age ``> stale_ms`` -> ``stale``, age ``< -future_ms`` -> ``future``, as without
+      clocks but on the sender's clock; neither moves the estimate. If *every* state of the
+      sender newer than its last accepted one is refused so for ``resync_ms``, one of the
+      clocks jumped (a GPS got its time, a SITL restarted): the estimate restarts there.
+    * the ``(time, seq)`` ordering rule as without clocks; only accepted states update the
+      estimate, so a replay (never newer) cannot drag it.
+
+    Messages of a sender without an estimate (operators' commands, a ground station's first
+    statuses) are judged against every known clock: accepted if within the window of ours or
+    of any sender's (the operator stamps in the clock of one of the agents).
+    """
+
+    def __init__(
+        self,
+        config: FreshnessConfig | None = None,
+        *,
+        clocks: ClockConfig | None = None,
+        learn: Iterable[int] = (MsgType.STATE,),
+    ) -> None:
         self.config = config or FreshnessConfig()
+        self.clocks = clocks
+        self._learn = frozenset(int(t) for t in learn)
         self._last: dict[tuple[int, int], tuple[int, int]] = {}
+        self._offsets: dict[int, ClockOffset] = {}
+        self._bad_since: dict[int, float] = {}  # sender -> our clock at its first refusal since an accept
+        self._clock_refused: dict[int, tuple[int, float]] = {}  # sender -> (count, last stamp - now)
+        self.resyncs = 0
 
     def check(self, stream: tuple[int, int], seq: int, time_ms: int, now_ms: int) -> None:
         """Accept (and remember) or raise :class:`CodecError` ``future``/``stale``/``replay``.
@@ -44,20 +146,85 @@ class Freshness:
         ``stream`` is ``(message type, sender)``. Only accepted messages move the stream's
         high-water mark, so a refused message can never lock a sender out.
         """
-        if time_ms - now_ms > self.config.future_ms:
-            raise CodecError("future", f"{time_ms - now_ms} ms ahead")
-        if now_ms - time_ms > self.config.stale_ms:
-            raise CodecError("stale", f"{now_ms - time_ms} ms old")
         mark = (time_ms, seq)
         last = self._last.get(stream)
-        if last is not None and mark <= last:
+        newer = last is None or mark > last
+        if self.clocks is None:
+            lo, hi = 0.0, 0.0
+            self._window(time_ms - now_ms, lo, hi)
+        elif stream[0] in self._learn:
+            self._check_learnt(stream[1], time_ms - now_ms, now_ms, newer)
+        else:
+            est = self._offsets.get(stream[1])
+            if est is not None:
+                lo = hi = est.offset
+            else:
+                known = [e.offset for e in self._offsets.values()]
+                lo, hi = min([0.0, *known]), max([0.0, *known])
+            self._window(time_ms - now_ms, lo, hi)
+        if not newer:
             raise CodecError("replay", f"(time, seq) {mark} not after {last}")
         self._last[stream] = mark
+        if self.clocks is not None and stream[0] in self._learn:
+            self._bad_since.pop(stream[1], None)
+            est = self._offsets.get(stream[1])
+            if est is None:
+                self._offsets[stream[1]] = ClockOffset(self.clocks, time_ms - now_ms, now_ms)
+            else:
+                est.update(time_ms - now_ms, now_ms)
+
+    def _window(self, x: float, lo: float, hi: float) -> None:
+        """Refuse ``x = stamp - now`` outside ``[lo - stale, hi + future]``."""
+        if x - hi > self.config.future_ms:
+            raise CodecError("future", f"{x - hi:.0f} ms ahead")
+        if lo - x > self.config.stale_ms:
+            raise CodecError("stale", f"{lo - x:.0f} ms old")
+
+    def _check_learnt(self, sender: int, x: int, now_ms: int, newer: bool) -> None:
+        cfg = self.clocks
+        assert cfg is not None
+        if abs(x) > cfg.max_offset_ms:
+            n, _ = self._clock_refused.get(sender, (0, 0.0))
+            self._clock_refused[sender] = (n + 1, float(x))
+            raise CodecError("future" if x > 0 else "stale",
+                             f"clock offset {x / 1000:+.1f} s beyond {cfg.max_offset_ms / 1000:g} s")  # fmt: skip
+        est = self._offsets.get(sender)
+        if est is None:
+            return
+        age = est.age(x)
+        warm = now_ms - est.started <= cfg.window_ms
+        if age <= self.config.stale_ms and (age >= -self.config.future_ms or warm):
+            return
+        if newer:
+            since = self._bad_since.setdefault(sender, now_ms)
+            if now_ms - since >= cfg.resync_ms:
+                # Every newer state refused for resync_ms: a clock jumped. Start over from here.
+                del self._offsets[sender]
+                self.resyncs += 1
+                return
+        if age > self.config.stale_ms:
+            raise CodecError("stale", f"{age:.0f} ms old on its clock (offset {est.offset:.0f} ms)")
+        raise CodecError("future", f"{-age:.0f} ms ahead on its clock (offset {est.offset:.0f} ms)")
+
+    def offset_ms(self, sender: int) -> float | None:
+        """``sender``'s clock minus ours, ms, as estimated (None: no state accepted yet)."""
+        est = self._offsets.get(sender)
+        return None if est is None else est.offset
+
+    def offsets(self) -> dict[int, float]:
+        """Every sender's estimated offset, ms."""
+        return {s: e.offset for s, e in self._offsets.items()}
+
+    def clock_refusals(self) -> dict[int, tuple[int, float]]:
+        """Per sender refused for its offset: (count, last ``stamp - now`` in ms)."""
+        return dict(self._clock_refused)
 
     def forget(self, sender: int) -> None:
-        """Drop every stream of ``sender`` (e.g. after it left)."""
+        """Drop every stream and the clock estimate of ``sender`` (e.g. after it left)."""
         for stream in [s for s in self._last if s[1] == sender]:
             del self._last[stream]
+        self._offsets.pop(sender, None)
+        self._bad_since.pop(sender, None)
 
 
 class Receiver:
@@ -65,6 +232,8 @@ class Receiver:
 
     ``team``: sysids whose states/acks/events are accepted (None: any authenticated sender).
     ``operators``: senders whose commands are accepted (None: any authenticated sender).
+    ``clocks``: estimate each sender's clock offset (see :class:`Freshness`); None: every
+    sender is on the receiver's clock.
     Not thread-safe by itself; the peer link calls it under its lock.
     """
 
@@ -75,11 +244,12 @@ class Receiver:
         team: Iterable[int] | None = None,
         operators: Iterable[int] | None = None,
         freshness: FreshnessConfig | None = None,
+        clocks: ClockConfig | None = None,
     ) -> None:
         self._signer = as_signer(key)
         self.team: frozenset[int] | None = None if team is None else frozenset(team)
         self.operators: frozenset[int] | None = None if operators is None else frozenset(operators)
-        self.freshness = Freshness(freshness)
+        self.freshness = Freshness(freshness, clocks=clocks)
         self._rejected = dict.fromkeys(REASONS, 0)
         self.accepted = 0
 
