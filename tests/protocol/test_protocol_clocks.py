@@ -149,8 +149,8 @@ def test_receiver_with_clocks_counts_and_other_types_use_the_estimate() -> None:
     rx.accept(state(2, 1, NOW + 3000), NOW)  # agent 2 is 3 s ahead of us
     rx.accept(state(3, 1, NOW - 3000), NOW)  # agent 3 is 3 s behind
     # An operator stamps in one agent's clock: accepted if within the window of any.
-    for t in (NOW + 3000, NOW - 3000, NOW):
-        rx.accept(OperatorCommand(255, CommandCode.GO, 1, t, t).encode(KEY), NOW)
+    for seq, t in enumerate((NOW - 3000, NOW, NOW + 3000)):
+        rx.accept(OperatorCommand(255, CommandCode.GO, 1, seq, t).encode(KEY), NOW)
     with pytest.raises(CodecError) as e:
         rx.accept(OperatorCommand(255, CommandCode.GO, 1, 9, NOW + 5000).encode(KEY), NOW)
     assert e.value.reason == "future"
