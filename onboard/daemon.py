@@ -195,7 +195,8 @@ class Daemon:
         self.core = AgentCore(m, sysid)
         self.peers = PeerLink(
             PeerLinkConfig(swarm=m.team.name, sysid=sysid, team=team_of(m.team.sysids), zenoh=cfg.zenoh,
-                           stale_s=m.peers.timeout),
+                           stale_s=m.peers.timeout, max_clock_offset_s=m.peers.max_clock_offset,
+                           warn_clock_offset_s=m.peers.warn_clock_offset),
             cfg.key, clock=self.clock.now,
         )
         self.peers.open()

@@ -208,10 +208,14 @@ class WindSettings:
 
 @dataclass(frozen=True, slots=True)
 class PeerSettings:
-    """The peer link: publication rate and when a silent peer is gone."""
+    """The peer link: publication rate, when a silent peer is gone, and how far a peer's
+    clock may be from ours (s): refused beyond ``max_clock_offset``, a warning beyond
+    ``warn_clock_offset``; within, each peer's offset is estimated and its states aged on it."""
 
     rate_hz: float = 10.0
     timeout: float = 1.0
+    max_clock_offset: float = 10.0
+    warn_clock_offset: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -391,7 +395,12 @@ def _build(doc: dict[str, Any]) -> Mission:
     autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
     _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
     peers = _dataclass(PeerSettings, doc.get("peers", {}), "peers")
-    _positive(peers, "peers", ("rate_hz", "timeout"))
+    _positive(peers, "peers", ("rate_hz", "timeout", "max_clock_offset", "warn_clock_offset"))
+    if peers.warn_clock_offset > peers.max_clock_offset:
+        raise MissionError(
+            f"peers.warn_clock_offset = {peers.warn_clock_offset}: must not exceed "
+            f"peers.max_clock_offset = {peers.max_clock_offset}"
+        )
     wind = _dataclass(WindSettings, doc.get("wind", {}), "wind")
     _positive(wind, "wind", ("filter_s",))
     half = 0.5 * (envelope.airspeed_max - envelope.airspeed_min)

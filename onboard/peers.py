@@ -37,7 +37,7 @@ from typing import Any, Final
 
 from protocol import keyspace
 from protocol.errors import REASONS, CodecError, KeyspaceError, LinkError
-from protocol.freshness import FreshnessConfig, Receiver
+from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
 from protocol.messages import (
     MAX_PHASE,
     Ack,
@@ -45,6 +45,7 @@ from protocol.messages import (
     AgentState,
     CommandCode,
     Event,
+    EventCode,
     OperatorCommand,
     Status,
 )
@@ -55,6 +56,7 @@ log = logging.getLogger("vlswarm.peers")
 
 _LOG_EVERY_S: Final[float] = 5.0  # rate limit of rejection warnings, per reason
 _MAX_QUEUED: Final[int] = 256  # bound on queued commands/acks/membership events
+_CLOCK_WARN_EVERY_S: Final[float] = 30.0  # rate limit of clock warnings, per peer
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,10 @@ class PeerLinkConfig:
     ``zenoh``: session settings (None: :func:`protocol.zconfig.loopback_settings`).
     ``stale_s``: states older than this are refused and drop out of the view.
     ``future_s``: tolerated clock skew; states further ahead are refused as ``future``.
+    ``max_clock_offset_s``: a peer whose clock is further than this from ours is refused
+    (counted as ``future``/``stale`` and in ``clock_refused``, with a warning); within it each
+    peer's offset is estimated and its states aged on its own clock
+    (:class:`protocol.freshness.Freshness`). ``warn_clock_offset_s``: an offset worth a warning.
     ``auto_ack``: ack every authenticated command at the next :meth:`PeerLink.service`
     (ACCEPTED, or OUTDATED if its epoch is older than ours); False: a command that advances
     the epoch is acked only when the daemon calls :meth:`PeerLink.ack` (after its phase
@@ -80,6 +86,8 @@ class PeerLinkConfig:
     stale_s: float = 1.0
     future_s: float = 0.5
     auto_ack: bool = True
+    max_clock_offset_s: float = 10.0
+    warn_clock_offset_s: float = 1.0
 
     def __post_init__(self) -> None:
         keyspace.check_swarm(self.swarm)
@@ -87,6 +95,8 @@ class PeerLinkConfig:
             raise ValueError(f"sysid must be in 1..255, got {self.sysid}")
         if self.stale_s <= 0 or self.future_s < 0:
             raise ValueError("stale_s must be > 0 and future_s >= 0")
+        if not 0 < self.warn_clock_offset_s <= self.max_clock_offset_s:
+            raise ValueError("clock offsets: need 0 < warn_clock_offset_s <= max_clock_offset_s")
 
 
 @dataclass(frozen=True)
@@ -158,11 +168,17 @@ class PeerLink:
             freshness=FreshnessConfig(
                 stale_ms=round(config.stale_s * 1000), future_ms=round(config.future_s * 1000)
             ),
+            clocks=ClockConfig(
+                max_offset_ms=round(config.max_clock_offset_s * 1000),
+                warn_offset_ms=round(config.warn_clock_offset_s * 1000),
+            ),
         )
         self._extra = {
             "sent": 0, "send_errors": 0, "joins": 0, "leaves": 0,
             "commands": 0, "acks_sent": 0, "ignored": 0, "callback_errors": 0,
+            "clock_refused": 0, "clock_warnings": 0,
         }  # fmt: skip
+        self._clock_told: dict[int, tuple[float, int]] = {}  # sysid -> (monotonic time told, refusals then)
         self._peers: dict[int, tuple[AgentState, float]] = {}
         self._alive: set[int] = set()
         self._events: deque[MembershipEvent] = deque(maxlen=_MAX_QUEUED)
@@ -319,23 +335,68 @@ class PeerLink:
 
     def publish_status(self, **fields: Any) -> Status:
         """Sign and publish our health (:meth:`protocol.messages.Status.from_si` fields, less
-        sysid/seq/time_s/phase/rejected, which the link fills in); return what was sent."""
+        sysid/seq/time_s/phase/rejected/clock_*, which the link fills in); return what was sent."""
         with self._lock:
             self._seq = (self._seq + 1) & 0xFFFFFFFF
             seq, phase = self._seq, self._phase
+        worst = max(self.clock_offsets().items(), key=lambda kv: abs(kv[1]), default=None)
         st = Status.from_si(
-            sysid=self.config.sysid, seq=seq, time_s=self._clock(), phase=phase, rejected=self.rejected(), **fields
+            sysid=self.config.sysid, seq=seq, time_s=self._clock(), phase=phase, rejected=self.rejected(),
+            clock_offset=None if worst is None else worst[1], clock_peer=0 if worst is None else worst[0],
+            **fields,
         )
         self._put(self._pub_status, st.encode(self._signer))
         return st
 
     def service(self) -> None:
-        """Send pending acks (called by :meth:`publish_state`; call it if you do not publish)."""
+        """Send pending acks and clock warnings (called by :meth:`publish_state`; call it if
+        you do not publish)."""
         with self._lock:
             pending = list(self._pending_acks)
             self._pending_acks.clear()
         for p in pending:
             self._send_ack(p.cmd, p.result, p.agent_epoch)
+        self._clock_warnings()
+
+    def clock_offsets(self) -> dict[int, float]:
+        """Each peer's clock minus ours, seconds, as estimated from its states (see
+        :class:`protocol.freshness.Freshness`); a peer refused for its offset is absent."""
+        with self._lock:
+            offs = self._rx.freshness.offsets()
+        return {s: o * 1e-3 for s, o in offs.items() if s != self.config.sysid}
+
+    def _clock_warnings(self) -> None:
+        """Warn (log and event, each peer at most every ``_CLOCK_WARN_EVERY_S``) of a peer
+        whose clock is past the warning threshold, or refused past the limit."""
+        cfg = self.config
+        with self._lock:
+            offs = self._rx.freshness.offsets()
+            refused = self._rx.freshness.clock_refusals()
+            self._extra["clock_refused"] = sum(n for n, _ in refused.values())
+        t = time.monotonic()
+        out: list[tuple[int, str, float]] = []
+        for sysid in sorted(set(offs) | set(refused)):
+            n, x = refused.get(sysid, (0, 0.0))
+            told_t, told_n = self._clock_told.get(sysid, (-1e9, 0))
+            if t - told_t < _CLOCK_WARN_EVERY_S:
+                continue
+            if n > told_n:
+                text = f"peer {sysid} clock {x * 1e-3:+.1f}s: refused"
+                log.warning("peer %d: clock %+.1f s from ours, beyond peers.max_clock_offset = %g s: its states "
+                            "are refused (%d so far)", sysid, x * 1e-3, cfg.max_clock_offset_s, n)
+                out.append((sysid, text, x))
+            elif sysid in offs and abs(offs[sysid]) > cfg.warn_clock_offset_s * 1000:
+                text = f"peer {sysid} clock {offs[sysid] * 1e-3:+.1f}s"
+                log.warning("peer %d: clock %+.2f s from ours (accepted: offset estimated; warning above %g s)",
+                            sysid, offs[sysid] * 1e-3, cfg.warn_clock_offset_s)
+                out.append((sysid, text, offs[sysid]))
+            else:
+                continue
+            self._clock_told[sysid] = (t, n)
+        for sysid, text, x in out:
+            with self._lock:
+                self._extra["clock_warnings"] += 1
+            self.publish_event(EventCode.WARNING, text[:32], _clamp_i32(round(x)))
 
     def ack(self, cmd: OperatorCommand, result: AckResult = AckResult.ACCEPTED) -> None:
         """Ack ``cmd`` now (for ``auto_ack=False``: after the phase manager decided)."""
@@ -347,16 +408,19 @@ class PeerLink:
     def view(self, now: float | None = None) -> dict[int, PeerEntry]:
         """The team as last heard: sysid -> entry, only peers whose state is fresh.
 
-        ``now`` (UNIX s, the link's clock by default) sets the ages; a peer whose last state
+        ``now`` (UNIX s, the link's clock by default) sets the ages, each on the peer's clock
+        corrected by its estimated offset (:meth:`clock_offsets`); a peer whose last state
         is older than ``stale_s``, or whose token left, is absent. Our own sysid is absent.
         """
         now = self._clock() if now is None else now
         with self._lock:
             items = list(self._peers.items())
             alive = set(self._alive)
+            offs = self._rx.freshness.offsets()
         out: dict[int, PeerEntry] = {}
         for sysid, (st, rx) in items:
-            age = now - st.time_ms * 1e-3
+            # On the peer's clock brought to ours: its delay beyond the least one seen.
+            age = now - (st.time_ms - offs.get(sysid, 0.0)) * 1e-3
             if age <= self.config.stale_s:
                 out[sysid] = PeerEntry(st, age, sysid in alive, rx)
         return out
@@ -389,12 +453,16 @@ class PeerLink:
         """Rejections per reason (decode, auth, foreign, future, stale, replay) and traffic.
 
         Extra keys: accepted, sent, send_errors, joins, leaves, commands, acks_sent, ignored
-        (authenticated commands addressed to another agent), callback_errors (bugs caught).
+        (authenticated commands addressed to another agent), callback_errors (bugs caught),
+        clock_refused (states refused for a clock offset beyond the limit; also in future or
+        stale), clock_warnings (warnings sent), clock_resyncs (estimates restarted: a jump).
         """
         with self._lock:
             out = self._rx.rejected()
             out["accepted"] = self._rx.accepted
             out.update(self._extra)
+            out["clock_refused"] = sum(n for n, _ in self._rx.freshness.clock_refusals().values())
+            out["clock_resyncs"] = self._rx.freshness.resyncs
         return out
 
     def rejected(self) -> dict[str, int]:
@@ -571,6 +639,10 @@ def _key_sysid(key: str) -> int:
         return keyspace.sysid_of(key)
     except KeyspaceError:
         return -1
+
+
+def _clamp_i32(v: int) -> int:
+    return max(-(2**31), min(2**31 - 1, v))
 
 
 def team_of(sysids: Iterable[int]) -> frozenset[int]:

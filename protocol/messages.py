@@ -20,9 +20,10 @@ Ack             ver type sysid code result phase cmd_sender |            27    4
                 epoch:u16 agent_epoch:u16 seq:u32 cmd_seq:u32 time_ms:u64
 Event           ver type sysid code phase | epoch:u16 seq:u32            55    71
                 time_ms:u64 value:i32 text:32s (UTF-8, NUL padded)
-Status          ver type sysid phase | seq:u32 time_ms:u64 |             39    55
+Status          ver type sysid phase | seq:u32 time_ms:u64 |             42    58
                 mode:u8 health:u8 airspeed:u16 cm/s slot:u16 dm |
-                peers:u8 telemetry_age:u16 ms | rejected:6*u16 | nacks:u16
+                peers:u8 telemetry_age:u16 ms | rejected:6*u16 | nacks:u16 |
+                clock_offset:i16 ms clock_peer:u8
 =============== ======================================================= ===== =========
 
 Units follow MAVLink's GLOBAL_POSITION_INT so the daemon copies them without conversion:
@@ -95,7 +96,7 @@ _STATE = struct.Struct("<BBBBIQiiihhhHBH")
 _COMMAND = struct.Struct("<BBBBBHIQi")
 _ACK = struct.Struct("<BBBBBBBHHIIQ")
 _EVENT = struct.Struct(f"<BBBBBHIQi{TEXT_SIZE}s")
-_STATUS = struct.Struct("<BBBBIQBBHHBH6HH")
+_STATUS = struct.Struct("<BBBBIQBBHHBH6HHhB")
 
 STATE_SIZE: Final[int] = _STATE.size + TAG_SIZE
 COMMAND_SIZE: Final[int] = _COMMAND.size + TAG_SIZE
@@ -336,6 +337,7 @@ class Health(IntFlag):
 
 
 STATUS_UNKNOWN: Final[int] = 0xFFFF  # ``slot_dm`` or ``telemetry_age_ms`` not known
+OFFSET_UNKNOWN: Final[int] = -32768  # ``clock_offset_ms``: no peer's clock estimated
 MODE_UNKNOWN: Final[int] = 0xFF
 
 
@@ -346,7 +348,10 @@ class Status:
     What an operator's table needs and the 10 Hz state does not carry: the autopilot's mode
     (ArduPlane custom_mode), armed and link health, airspeed, the distance to the agent's slot
     in the current pattern, and what the agent's peer link refused (``rejected``, in the order
-    of :data:`protocol.errors.REASONS`), saturating at 65535.
+    of :data:`protocol.errors.REASONS`), saturating at 65535. ``clock_offset_ms`` is the
+    largest (in magnitude) of the clock offsets the agent estimated for its peers, peer's
+    clock minus its own, saturating at +-32.767 s, and ``clock_peer`` the peer's sysid
+    (0: none estimated).
     """
 
     sysid: int
@@ -361,6 +366,8 @@ class Status:
     telemetry_age_ms: int = STATUS_UNKNOWN
     rejected: tuple[int, int, int, int, int, int] = (0, 0, 0, 0, 0, 0)
     nacks: int = 0
+    clock_offset_ms: int = OFFSET_UNKNOWN
+    clock_peer: int = 0
 
     @property
     def sender(self) -> int:
@@ -382,6 +389,11 @@ class Status:
         """Age of the last autopilot telemetry, s (None: never heard)."""
         return None if self.telemetry_age_ms == STATUS_UNKNOWN else self.telemetry_age_ms * 1e-3
 
+    @property
+    def clock_offset(self) -> float | None:
+        """The worst peer clock offset, s (None: no peer's clock estimated)."""
+        return None if self.clock_offset_ms == OFFSET_UNKNOWN else self.clock_offset_ms * 1e-3
+
     def rejected_by_reason(self) -> dict[str, int]:
         """``rejected`` keyed by reason."""
         from .errors import REASONS
@@ -392,7 +404,8 @@ class Status:
     def from_si(
         cls, *, sysid: int, seq: int, time_s: float, phase: int, mode: int | None, health: int,
         airspeed: float, slot_distance: float | None, peers: int, telemetry_age: float | None,
-        rejected: dict[str, int], nacks: int = 0,
+        rejected: dict[str, int], nacks: int = 0, clock_offset: float | None = None,
+        clock_peer: int = 0,
     ) -> Status:
         """Build from SI values, clamping each to its field (None: unknown)."""
         from .errors import REASONS
@@ -408,6 +421,8 @@ class Status:
             telemetry_age_ms=STATUS_UNKNOWN if telemetry_age is None else _clamp(telemetry_age * 1000, u16),
             rejected=tuple(_clamp(rejected.get(r, 0), (0, 0xFFFF)) for r in REASONS),  # type: ignore[arg-type]
             nacks=_clamp(nacks, (0, 0xFFFF)),
+            clock_offset_ms=OFFSET_UNKNOWN if clock_offset is None else _clamp(clock_offset * 1000, (-32767, 32767)),
+            clock_peer=0 if clock_offset is None else _clamp(clock_peer, (0, 255)),
         )  # fmt: skip
 
     def encode(self, key: KeyLike) -> bytes:
@@ -418,7 +433,7 @@ class Status:
             _STATUS, "Status", key,
             VERSION, MsgType.STATUS, self.sysid, self.phase, self.seq, self.time_ms,
             self.mode, self.health, self.airspeed_cms, self.slot_dm, self.peers,
-            self.telemetry_age_ms, *self.rejected, self.nacks,
+            self.telemetry_age_ms, *self.rejected, self.nacks, self.clock_offset_ms, self.clock_peer,
         )  # fmt: skip
 
 
@@ -487,7 +502,7 @@ def decode(data: bytes, key: KeyLike) -> Message:
         _check(sysid != 0, "sysid 0")
         _check(phase <= MAX_PHASE, f"phase {phase}")
         return Status(sysid, seq, time_ms, phase, mode, health, airspeed, slot, peers, age,
-                      tuple(rest[:6]), rest[6])  # fmt: skip
+                      tuple(rest[:6]), rest[6], rest[7], rest[8])  # fmt: skip
     # MsgType.EVENT (the size table admits no other type)
     _, _, sysid, code, phase, epoch, seq, time_ms, value, raw = _EVENT.unpack(body)
     _check(sysid != 0, "sysid 0")

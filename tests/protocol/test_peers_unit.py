@@ -72,13 +72,19 @@ def feed_cmd(link: PeerLink, cmd: OperatorCommand) -> None:
 
 
 def test_view_ages_and_staleness() -> None:
+    """Ages are on each peer's clock brought to ours: 2 runs 0.2 s behind us, so its first
+    state (stamped T0 - 0.2 on arrival at T0) is 0 s old, and one delayed 0.3 s more is 0.3 s."""
     link, clock, _ = make_link()
     feed_state(link, 2, state(2, 1, T0 - 0.2))
     feed_state(link, 3, state(3, 1, T0))
+    assert link.clock_offsets() == {2: pytest.approx(-0.2), 3: pytest.approx(0.0)}
     v = link.view()
-    assert set(v) == {2, 3} and v[2].age == pytest.approx(0.2) and v[3].age == pytest.approx(0)
-    clock.t = T0 + 0.9
-    assert set(link.view()) == {3}  # 2's state is now 1.1 s old
+    assert set(v) == {2, 3} and v[2].age == pytest.approx(0.0) and v[3].age == pytest.approx(0)
+    clock.t = T0 + 0.4
+    feed_state(link, 2, state(2, 2, T0 - 0.2 + 0.1))  # sent at our T0 + 0.1, 0.3 s in transit
+    assert link.view()[2].age == pytest.approx(0.3)
+    clock.t = T0 + 1.05
+    assert set(link.view()) == {2}  # 3's state is now 1.05 s old, 2's 0.95 s
     assert set(link.view(now=T0)) == {2, 3}
     clock.t = T0 + 2
     assert link.view() == {}
@@ -92,13 +98,14 @@ def test_rejections_counted_per_reason() -> None:
     feed_state(link, 2, b"junk")  # decode
     feed_state(link, 2, AgentState(2, 9, round(T0 * 1000), 0, 0, 0, 0, 0, 0, 1).encode(b"v" * 32))
     feed_state(link, 7, state(7, 1, T0))  # foreign
-    feed_state(link, 2, state(2, 2, T0 + 3))  # future
+    feed_state(link, 2, state(2, 2, T0 + 12))  # future: beyond peers.max_clock_offset (10 s)
     feed_state(link, 2, state(2, 3, T0 - 3))  # stale
     feed_state(link, 1, state(1, 1, T0))  # someone else claims our sysid
     feed_state(link, 3, state(3, 1, T0), key_sysid=2)  # signed state of 3 on 2's key
     link._on_state(_Sample(state_key(SW, 2), None))  # type: ignore[arg-type]  # unreadable
     assert link.rejected() == {"decode": 3, "auth": 1, "foreign": 2, "future": 1, "stale": 1,
                                "replay": 1}  # fmt: skip
+    assert link.counters()["clock_refused"] == 1
     assert set(link.view()) == {2}
 
 
@@ -227,3 +234,37 @@ def test_fuzz_callbacks_only_count(data: bytes, where: str) -> None:
     assert c["callback_errors"] == 0
     assert c["decode"] + c["auth"] == 1
     assert link.view() == {} and link.epoch_info().epoch == 0 and pub.sent == []
+
+
+def test_peers_seconds_apart_are_live_and_warned_once() -> None:
+    """2 runs 3 s ahead of us, 3 runs 12 s behind (past peers.max_clock_offset = 10 s)."""
+    from protocol import Event, Status
+
+    link, clock, pub = make_link()
+    link._pub_status = pub
+    for k in range(30):
+        clock.t = T0 + 0.1 * k
+        feed_state(link, 2, state(2, k, clock.t + 3.0 - 0.01))
+        feed_state(link, 3, state(3, k, clock.t - 12.0))
+        link.service()
+    assert set(link.view()) == {2} and link.view()[2].age == pytest.approx(0.0, abs=1e-3)
+    assert link.clock_offsets() == {2: pytest.approx(2.99)}
+    c = link.counters()
+    assert c["stale"] == 30 and c["clock_refused"] == 30 and c["future"] == 0
+    events = [m for m in map(lambda d: decode(d, KEY), pub.sent) if isinstance(m, Event)]
+    # One warning each in 3 s (rate-limited): 2 accepted but off, 3 refused.
+    assert sorted(e.text for e in events) == ["peer 2 clock +3.0s", "peer 3 clock -12.0s: refused"]
+    assert c["clock_warnings"] == 2
+    link.publish_status(mode=None, health=0, airspeed=0.0, slot_distance=None, peers=1, telemetry_age=None)
+    st = decode(pub.sent[-1], KEY)
+    assert isinstance(st, Status) and st.clock_peer == 2 and st.clock_offset == pytest.approx(2.99)
+
+
+def test_command_stamped_on_a_peers_clock_is_obeyed() -> None:
+    """The operator stamps commands on the swarm's clock, i.e. one agent's: 2's, 3 s ahead."""
+    link, clock, _ = make_link()
+    feed_state(link, 2, state(2, 1, T0 + 3.0))
+    feed_cmd(link, OperatorCommand(255, CommandCode.GO, 1, 1, round((T0 + 3.2) * 1000)))
+    assert [c.epoch for c in link.take_commands()] == [1]
+    feed_cmd(link, OperatorCommand(255, CommandCode.ABORT, 2, 2, round((T0 + 4.0) * 1000)))
+    assert link.take_commands() == [] and link.rejected()["future"] == 1  # ahead of every clock
