@@ -56,6 +56,21 @@ def _wind(text: str) -> tuple[float, float]:
     return parts[0], parts[1]
 
 
+def _sysid_value(what: str, positive: bool = False):
+    """Parser of ``SYSID=VALUE`` (``--clock-offset``, ``--clock-rate``)."""
+    def parse(text: str) -> tuple[int, float]:
+        head, sep, tail = text.partition("=")
+        try:
+            sysid, v = int(head), float(tail)
+        except ValueError:
+            sysid, v = 0, math.nan
+        if not sep or not 1 <= sysid <= 250 or not math.isfinite(v) or (positive and v <= 0):
+            raise argparse.ArgumentTypeError(f"expected SYSID={what}, got {text!r}")
+        return sysid, v
+    parse.__name__ = what.lower()
+    return parse
+
+
 def _wrap(fn):
     """Turn ValueError of a parser into an argparse error naming the value."""
     def t(text: str):
@@ -101,6 +116,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gps-loss", type=_wrap(parse_gps_loss), action="append", default=[],
                    metavar="SYSID@T[:DUR]",
                    help="SYSID's GPS loses its fix at T (for DUR s); the estimator dead-reckons")
+    p.add_argument("--clock-offset", type=_sysid_value("SECONDS"), action="append", default=[],
+                   metavar="SYSID=S", help="SYSID's SYSTEM_TIME is S seconds off the common clock")
+    p.add_argument("--clock-rate", type=_sysid_value("RATE", positive=True), action="append", default=[],
+                   metavar="SYSID=R", help="SYSID's SYSTEM_TIME runs R times the common clock (1.01: 1 %% fast)")
     p.add_argument("--duration", type=_positive, metavar="S",
                    help="stop after S simulated seconds (default: run until interrupted)")
     p.add_argument("-v", "--verbose", action="store_true", help="log rejected input")
@@ -125,10 +144,16 @@ def main(args: argparse.Namespace) -> int:
     faults.glitches.extend(args.gps_glitch)
     faults.gps_losses.extend(args.gps_loss)
     truth = TruthRecorder() if args.truth else None
+    for flag, pairs in (("--clock-offset", args.clock_offset), ("--clock-rate", args.clock_rate)):
+        bad = [sid for sid, _ in pairs if sid > args.n]
+        if bad:
+            print(f"vl-sitl vehicles: error: {flag}: sysid {bad[0]} but only {args.n} vehicles", file=sys.stderr)
+            return 2
     swarm = Swarm(args.n, base_port=args.base_port, speedup=args.speedup, home=args.home,
                   wind=args.wind, gps_sigma=args.gps_noise, seed=args.seed,
                   spacing_m=args.spacing, faults=faults, truth=truth, settle_s=args.settle,
-                  unix_epoch=args.unix_epoch)
+                  unix_epoch=args.unix_epoch, clock_offsets=dict(args.clock_offset),
+                  clock_rates=dict(args.clock_rate))
     try:
         code = asyncio.run(_serve(swarm, args.duration))
     except OSError as e:

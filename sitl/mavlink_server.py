@@ -154,6 +154,14 @@ class VehicleServer:
         self._tm_t = -1.0
         self.lost = False
         self._home_announced = False
+        # Its SYSTEM_TIME clock: offset (s) and rate from the swarm's common clock, as two
+        # autopilots' clocks differ (an unsynchronised GPS, a SITL lagging under load).
+        self.clock_offset_s = 0.0
+        self.clock_rate = 1.0
+
+    def unix_time_us(self, tm: Telemetry) -> int:
+        """SYSTEM_TIME's time_unix_usec: the common clock, offset and scaled for this vehicle."""
+        return tm.time_unix_us + round((self.clock_offset_s + (self.clock_rate - 1.0) * tm.time_s) * 1e6)
 
     # ---------------------------------------------------------------- lifecycle
     async def start(self, host: str) -> None:
@@ -468,7 +476,7 @@ def _b_sys_status(v: VehicleServer, tm: Telemetry):
 
 
 def _b_system_time(v: VehicleServer, tm: Telemetry):
-    return mav.MAVLink_system_time_message(tm.time_unix_us, tm.time_boot_ms)
+    return mav.MAVLink_system_time_message(max(0, v.unix_time_us(tm)), tm.time_boot_ms)
 
 
 def _deg7(x: float) -> int:
@@ -538,6 +546,8 @@ class Swarm:
     ground ``spacing_m`` apart along east of ``home``, heading north. ``faults`` and
     ``truth`` may be given to inject faults and record the ground truth (10 Hz).
     ``ap_kwargs`` are passed to every :class:`Autopilot` (e.g. ``settle_s``, ``params``).
+    ``clock_offsets``/``clock_rates`` (sysid -> s, sysid -> rate) make a vehicle's SYSTEM_TIME
+    differ from the common clock: ``epoch + offset + rate * t``.
     """
 
     def __init__(self, n: int, *, base_port: int = 5760, host: str = "127.0.0.1",
@@ -545,6 +555,8 @@ class Swarm:
                  wind: tuple[float, float] = (0.0, 0.0), gps_sigma: float = 0.0, seed: int = 0,
                  spacing_m: float = 30.0, faults: FaultPlan | None = None,
                  truth: TruthRecorder | None = None, unix_epoch: float | None = None,
+                 clock_offsets: dict[int, float] | None = None,
+                 clock_rates: dict[int, float] | None = None,
                  **ap_kwargs) -> None:
         if n < 1:
             raise ValueError("n must be >= 1")
@@ -561,6 +573,16 @@ class Swarm:
                            gps_sigma=gps_sigma, seed=seed * 1000 + i, unix_epoch=epoch,
                            **ap_kwargs)
             self.vehicles.append(VehicleServer(self, ap, base_port + 10 * i))
+        for what, table in (("clock offset", clock_offsets), ("clock rate", clock_rates)):
+            for sysid, v in (table or {}).items():
+                if not 1 <= sysid <= n:
+                    raise ValueError(f"{what} for sysid {sysid}: vehicles are 1..{n}")
+                if not math.isfinite(v) or (what == "clock rate" and v <= 0):
+                    raise ValueError(f"{what} for sysid {sysid}: {v} is not a usable value")
+        for sysid, off in (clock_offsets or {}).items():
+            self.vehicles[sysid - 1].clock_offset_s = float(off)
+        for sysid, rate in (clock_rates or {}).items():
+            self.vehicles[sysid - 1].clock_rate = float(rate)
         self.now = 0.0
         self.ticks = 0
         self.max_tick_lag = 0.0  # largest wall delay of a tick beyond its period, s
