@@ -118,15 +118,22 @@ def _counts_text(counts: dict[str, int]) -> str:
 
 
 def render(view: SwarmView) -> Any:
-    """The status table of every known agent, and a line of what the GCS itself rejected."""
+    """The status table of every known agent, and a line of what the GCS itself rejected.
+
+    ``clock s``: the agent's autopilot clock minus the swarm clock (that of the ``ref`` agent);
+    ``peer clock s``: the largest offset the agent measured among its peers, and which peer.
+    Offsets past the warning threshold (1 s) are yellow.
+    """
     from rich.console import Group
     from rich.table import Table
     from rich.text import Text
 
     table = Table(title=f"swarm {view.swarm}", title_justify="left")
-    for col in ("sysid", "phase", "mode", "armed", "airspeed m/s", "alt m", "slot m", "age s", "ready", "flags",
-                "rejected"):  # fmt: skip
+    for col in ("sysid", "phase", "mode", "armed", "airspeed m/s", "alt m", "slot m", "age s", "clock s",
+                "peer clock s", "ready", "flags", "rejected"):  # fmt: skip
         table.add_column(col, justify="right" if col not in ("mode", "ready", "flags", "rejected") else "left")
+    warn = view.config.clocks.warn_offset_ms * 1e-3
+    ref = view.clock_reference
     for k, a in view.agents().items():
         st, status = a.state, a.status
         age = view.link_age(k)
@@ -148,13 +155,29 @@ def render(view: SwarmView) -> Any:
             "-" if st is None else f"{st.alt:.1f}",
             "-" if status is None or status.slot_distance is None else f"{status.slot_distance:.1f}",
             age_text,
+            _offset_text(view.clock_offset(k), warn) + (" ref" if k == ref else ""),
+            "-" if status is None or status.clock_offset is None
+            else f"{_offset_text(status.clock_offset, warn)} ({status.clock_peer})",
             ready,
             "-" if st is None else _flags_text(st.flags, st.phase),
             _counts_text(agent_counts) if status else "?",
         )
     own = view.rejected()
     line = Text(f"GCS rejected: {_counts_text({r: own[r] for r in REASONS})}")
+    refused = view.clock_refused()
+    if refused:
+        limit = view.config.clocks.max_offset_ms * 1e-3
+        line.append("\n" + "; ".join(f"sysid {k}: clock {x:+.1f} s from the swarm's, beyond {limit:g} s: refused"
+                                     for k, x in sorted(refused.items())), style="red")
     return Group(table, line)
+
+
+def _offset_text(offset: float | None, warn: float) -> str:
+    """A clock offset (s), yellow past the warning threshold: rejections follow near the limit."""
+    if offset is None:
+        return "-"
+    text = f"{offset:+.2f}"
+    return f"[yellow]{text}[/yellow]" if abs(offset) > warn else text
 
 
 def _console() -> Any:

@@ -6,7 +6,11 @@ a payload is authenticated first and checked for freshness on the swarm's clock
 (:class:`protocol.swarmclock.SwarmClock`), and whatever fails is counted under its reason
 (:meth:`SwarmView.rejected`) and otherwise ignored -- in particular it never creates an agent.
 
-The clock follows the agents' states, so what may move it is restricted: only authenticated
+The clock follows one agent's states (the *reference*: the first heard, until it has been
+silent for ``live_s``), because the agents' autopilot clocks may be seconds apart; every
+agent's offset from it is estimated from its states (:class:`protocol.freshness.Freshness`
+with clocks) and its states, statuses and events are judged on its own clock
+(:meth:`SwarmView.clock_offset`). What may move the clock is restricted: only authenticated
 states, on their own key, strictly newer than the last one observed from the same sender. A
 forgery (no valid tag) never reaches it; a replay (not newer) never does either. States are
 observed *before* the freshness check: at start-up the clock falls back to the GCS's UNIX time,
@@ -27,13 +31,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
 from protocol import keyspace
 from protocol.errors import REASONS, CodecError, KeyspaceError
-from protocol.freshness import FreshnessConfig, Receiver
+from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
 from protocol.messages import AgentState, Event, Message, Status, decode
 from protocol.signing import KeyLike, as_signer
 from protocol.swarmclock import SwarmClock
@@ -52,6 +56,7 @@ class ViewConfig:
     forget_s: float = 120.0
     events_kept: int = 100
     freshness: FreshnessConfig | None = None
+    clocks: ClockConfig = field(default_factory=ClockConfig)  # agents' clock offsets: limit, warning
 
 
 @dataclass(frozen=True)
@@ -92,7 +97,8 @@ class SwarmView:
         self._session = session
         self._signer = as_signer(key)
         self._wall = wall
-        self._rx = Receiver(self._signer, freshness=self.config.freshness)
+        self._rx = Receiver(self._signer, freshness=self.config.freshness, clocks=self.config.clocks)
+        self._ref: int | None = None  # the agent whose clock self.clock follows
         self._cond = threading.Condition()  # re-entrant: predicates may call our methods
         self._states: dict[int, tuple[AgentState, float]] = {}
         self._statuses: dict[int, tuple[Status, float]] = {}
@@ -158,10 +164,32 @@ class SwarmView:
         return self.agents().get(sysid)
 
     def link_age(self, sysid: int) -> float | None:
-        """Seconds since the timestamp of its last state, in swarm time (None: no state)."""
+        """Seconds since the timestamp of its last state, on its clock brought to the swarm's
+        (None: no state)."""
         with self._cond:
             st = self._states.get(sysid)
-            return None if st is None else self.clock.now() - st[0].time_s
+            if st is None:
+                return None
+            off = self._rx.freshness.offset_ms(sysid) or 0.0
+            return self.clock.now() - (st[0].time_ms - off) * 1e-3
+
+    def clock_offset(self, sysid: int) -> float | None:
+        """Its autopilot's clock minus the swarm clock's (the reference agent's), s (None: no
+        state accepted)."""
+        with self._cond:
+            off = self._rx.freshness.offset_ms(sysid)
+            return None if off is None else off * 1e-3
+
+    @property
+    def clock_reference(self) -> int | None:
+        """The agent whose clock the swarm clock follows (None: none heard yet)."""
+        with self._cond:
+            return self._ref
+
+    def clock_refused(self) -> dict[int, float]:
+        """Agents refused for a clock offset beyond the limit: sysid -> the last offset seen, s."""
+        with self._cond:
+            return {k: x * 1e-3 for k, (_, x) in self._rx.freshness.clock_refusals().items()}
 
     def max_epoch(self) -> int:
         """The highest command epoch carried by any agent's last state."""
@@ -180,7 +208,8 @@ class SwarmView:
 
     @property
     def unjudged(self) -> int:
-        """Authenticated statuses/events skipped because the clock was not fitted yet."""
+        """Authenticated messages skipped because the clock was not fitted yet (statuses,
+        events, states of agents other than the clock's reference)."""
         with self._cond:
             return self._unjudged
 
@@ -227,10 +256,16 @@ class SwarmView:
                 return
             if isinstance(msg, AgentState):
                 self._observe_clock(msg)
-            elif not self.clock.synced:
+            if not self.clock.synced and not (isinstance(msg, AgentState) and msg.sysid == self._ref):
                 # The swarm's rate is not known yet (the first states only give its time, and a
-                # SITL may run 10x): a status cannot be judged. Not the sender's fault, and another
-                # comes within a second: skip it, do not count it as a rejection.
+                # SITL may run 10x): only the reference's states can be judged, the others'
+                # offsets not learnt. Not the sender's fault, and another comes within a second:
+                # skip it, do not count it as a rejection.
+                self._unjudged += 1
+                return
+            if not isinstance(msg, AgentState) and self._rx.freshness.offset_ms(msg.sender) is None:
+                # Its clock is not known until one of its states is accepted (it may be seconds
+                # off ours): likewise skipped, not refused.
                 self._unjudged += 1
                 return
             try:
@@ -263,9 +298,20 @@ class SwarmView:
     def _observe_clock(self, st: AgentState) -> None:
         mark = (st.time_ms, st.seq)
         last = self._clock_marks.get(st.sysid)
-        if last is None or mark > last:  # a replay is never newer: it cannot move the clock
-            self._clock_marks[st.sysid] = mark
-            self.clock.observe(st.time_s)
+        if last is not None and mark <= last:  # a replay is never newer: it cannot move the clock
+            return
+        self._clock_marks[st.sysid] = mark
+        if st.sysid != self._ref:
+            ref = self._states.get(self._ref) if self._ref is not None else None
+            if self._ref is not None and (ref is None or self._wall() - ref[1] <= self.config.live_s):
+                return  # the reference is alive (or was not even accepted yet): keep its clock
+            off = self._rx.freshness.offset_ms(st.sysid)
+            if self._ref is not None and off is not None:
+                # Follow the new reference's clock from here on, without a jump in anyone's age.
+                self.clock.shift(off * 1e-3)
+                self._rx.freshness.shift_offsets(off)
+            self._ref = st.sysid
+        self.clock.observe(st.time_s)
 
     def _on_alive(self, sample: Any) -> None:
         self._guard(self._handle_alive, sample)

@@ -84,6 +84,11 @@ class ClockOffset:
         """Age (ms) of a state whose ``stamp - now`` is ``x``: ``offset - x``."""
         return self.offset - x
 
+    def shift(self, delta: float) -> None:
+        """Add ``delta`` to the offset and to every witness of the window."""
+        self.offset += delta
+        self._win = deque((t, x + delta) for t, x in self._win)
+
     def update(self, x: float, now: float) -> None:
         """Take one accepted state's ``x`` received at ``now``."""
         win = self._win
@@ -218,6 +223,12 @@ class Freshness:
     def clock_refusals(self) -> dict[int, tuple[int, float]]:
         """Per sender refused for its offset: (count, last ``stamp - now`` in ms)."""
         return dict(self._clock_refused)
+
+    def shift_offsets(self, delta_ms: float) -> None:
+        """Our clock moved ``delta_ms`` ahead (a ground station now follows another agent's
+        clock): every sender's offset is that much smaller. Marks are the senders' own."""
+        for est in self._offsets.values():
+            est.shift(-delta_ms)
 
     def forget(self, sender: int) -> None:
         """Drop every stream and the clock estimate of ``sender`` (e.g. after it left)."""

@@ -135,6 +135,14 @@ class SwarmClock:
             self._fit()
             return True
 
+    def shift(self, delta_s: float) -> None:
+        """Move the clock by ``delta_s`` keeping its rate (the ground station changed the agent
+        whose clock it follows: the new one is ``delta_s`` ahead of the old)."""
+        with self._lock:
+            self._points = deque(((w, t + delta_s) for w, t in self._points), maxlen=self.config.max_points)
+            self._intercept += delta_s
+            self._behind_since = None
+
     def reset(self) -> None:
         """Forget every observation (``now`` falls back until the next one)."""
         with self._lock:

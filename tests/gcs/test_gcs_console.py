@@ -60,7 +60,7 @@ class MuteLink(PeerLink):
 
 
 class FakeAgent:
-    def __init__(self, sysid: int, clock: AgentClock, *, mute: bool = False) -> None:
+    def __init__(self, sysid: int, clock: Any, *, mute: bool = False) -> None:
         self.sysid = sysid
         self.port = free_ports(1)[0]
         self.phase = 1
@@ -97,8 +97,10 @@ class Swarm:
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
-    def add(self, sysid: int, **kw: Any) -> FakeAgent:
-        a = FakeAgent(sysid, self.clock, **kw)
+    def add(self, sysid: int, *, clock_offset: float = 0.0, **kw: Any) -> FakeAgent:
+        """``clock_offset`` (s): the agent's autopilot clock is that far off the others'."""
+        clock = self.clock if clock_offset == 0.0 else (lambda: self.clock() + clock_offset)
+        a = FakeAgent(sysid, clock, **kw)
         with self._lock:
             self.agents[sysid] = a
         return a
@@ -199,6 +201,23 @@ def test_status_prints_every_agent_and_its_mode(team: Swarm, tmp_path: Path, key
     assert "GUIDED" in r1 and "ready" in r1 and "210.0" in r1 and "15.2" in r1 and "3.5" in r1
     assert "LOITER" in r2 and "not in GUIDED (mode LOITER)" in r2
     assert " 99 " in r3 and "phase 0: taking off" in r3
+    assert "GCS rejected: -" in out
+
+
+def test_status_shows_an_agent_whose_clock_is_off(team: Swarm, tmp_path: Path, key_file: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """Agent 4's autopilot clock is 3 s ahead of the others' (10x: 0.3 s of wall time): it is
+    shown, live, with its offset flagged, and nothing of it is refused."""
+    team.add(4, clock_offset=3.0)
+    code, out, err = gcs(capsys, *base_args(tmp_path, team, key_file), "status")
+    assert code == 0, err
+    r4 = row(out, 4)
+    assert "lost" not in r4 and "ready" in r4
+    m = re.search(r"([+-]\d+\.\d\d)", r4)
+    assert m and abs(float(m.group(1)) - 3.0) < 0.3, r4  # relative to the reference, one of 1..3
+    for k in (1, 2, 3):
+        m = re.search(r"([+-]\d+\.\d\d)", row(out, k))
+        assert m and abs(float(m.group(1))) < 0.3, row(out, k)
     assert "GCS rejected: -" in out
 
 
