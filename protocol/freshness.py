@@ -43,7 +43,8 @@ class ClockConfig:
     clocks (1 % is a poor crystal; a CPU-starved SITL lags by a few %), and the most an
     on-path attacker who delays every state can hide of that delay. ``resync_ms``: a sender
     whose every newer state is refused as stale or future for this long has had its clock (or
-    ours) jump: the estimate restarts from its states.
+    ours) jump: the estimate restarts from its states. ``warmup_states``: the warm-up lasts
+    this many states, or ``window_ms``, whichever is longer (our clock may jump meanwhile).
     """
 
     max_offset_ms: int = 10_000
@@ -51,6 +52,7 @@ class ClockConfig:
     window_ms: int = 2_000
     max_slew: float = 0.05
     resync_ms: int = 3_000
+    warmup_states: int = 20
 
     def __post_init__(self) -> None:
         if not (0 < self.warn_offset_ms <= self.max_offset_ms and self.window_ms > 0
@@ -73,10 +75,12 @@ class ClockOffset:
     accepted (authenticated, newer than the last accepted of the sender, within the window).
     """
 
-    def __init__(self, config: ClockConfig, x: float, now: float) -> None:
+    def __init__(self, config: ClockConfig, x: float, now: float, *, started: float | None = None,
+                 n: int = 0) -> None:
         self.config = config
+        self.n = n  # states taken (warm-up: see Freshness)
         self.offset = float(x)
-        self.started = now  # receiver's clock at the first state (warm-up: see Freshness)
+        self.started = now if started is None else started  # our clock at the first state (warm-up)
         self._t = now
         self._win: deque[tuple[float, float]] = deque([(now, float(x))])  # (now, x), x decreasing
 
@@ -91,6 +95,7 @@ class ClockOffset:
 
     def update(self, x: float, now: float) -> None:
         """Take one accepted state's ``x`` received at ``now``."""
+        self.n += 1
         win = self._win
         while win and win[-1][1] <= x:
             win.pop()  # never the maximum again while this newer one is in the window
@@ -115,8 +120,11 @@ class Freshness:
     * ``|stamp - now| > max_offset_ms``: refused (``future`` or ``stale``), counted in
       :meth:`clock_refusals`; the estimate is never touched.
     * first state: the estimate starts at its ``x``. For ``window_ms`` after that (warm-up) a
-      state ahead of the estimate raises it whatever the step, so a first state that was a
-      replay (or just late) is corrected by the next genuine one.
+      state ahead of the estimate raises it whatever the step (the warm-up also lasts
+      ``warmup_states`` states: our own clock may jump while it starts), so a first state that was a
+      replay (or just late) is corrected by the next genuine one; a newer state far behind it
+      restarts the estimate there (a daemon catching up on a backlog at start-up: its clock,
+      or ours, was behind).
     * then: age ``> stale_ms`` -> ``stale``, age ``< -future_ms`` -> ``future``, as without
       clocks but on the sender's clock; neither moves the estimate. If *every* state of the
       sender newer than its last accepted one is refused so for ``resync_ms``, one of the
@@ -197,8 +205,13 @@ class Freshness:
         if est is None:
             return
         age = est.age(x)
-        warm = now_ms - est.started <= cfg.window_ms
+        warm = est.n < cfg.warmup_states or now_ms - est.started <= cfg.window_ms
         if age <= self.config.stale_ms and (age >= -self.config.future_ms or warm):
+            return
+        if warm and newer:
+            # Still learning: one of the first states was fresher than the rest will be (ours
+            # or its daemon was catching up on a backlog at start-up). Start over from this one.
+            self._offsets[sender] = ClockOffset(cfg, x, now_ms, started=est.started, n=est.n)
             return
         if newer:
             since = self._bad_since.setdefault(sender, now_ms)

@@ -158,3 +158,14 @@ def test_receiver_with_clocks_counts_and_other_types_use_the_estimate() -> None:
         rx.accept(OperatorCommand(255, CommandCode.GO, 1, 9, NOW - 4500).encode(KEY), NOW)
     assert e.value.reason == "stale"
     assert rx.rejected()["future"] == 1 and rx.rejected()["stale"] == 1
+
+
+def test_our_clock_catching_up_during_warm_up_costs_no_state() -> None:
+    """At start-up our clock lagged 2.4 s (a MAVLink backlog), then caught up: the first
+    estimate was 2.4 s too high; within the warm-up the next states restart it, none refused."""
+    f = Freshness(clocks=ClockConfig())
+    assert outcome(f, 2, 1, NOW + 3000, NOW - 2400) == "accepted"
+    for k in range(2, 40):
+        t = NOW + 100 * k
+        assert outcome(f, 2, k, t + 3000, t + 5) == "accepted", k
+    assert abs(f.offset_ms(2) - 2995) < 1.0 and f.resyncs == 0
