@@ -149,6 +149,13 @@ def test_clocks_three_seconds_apart_fly_as_one_team(pair: Pair) -> None:
     for sysid, p in pair.procs.items():
         assert p.wait(timeout=20) == 0, (pair.tmp / f"d{sysid}.out").read_text()[-2000:]
     logs = pair.tmp / "logs"
+    ticks: dict[int, list[dict[str, str]]] = {}
+    for sysid in (1, 2):
+        with (logs / f"ticks-{sysid}.csv").open() as f:
+            ticks[sysid] = [r for r in csv.DictReader(f) if int(r["phase"]) >= 1]
+    # From 1 s after both reached phase 1 (times on 1's clock; 2's is OFFSET ahead), each
+    # counts the other as a member (N = 2): it was not flying as a team of one.
+    both = max(float(ticks[1][0]["t"]), float(ticks[2][0]["t"]) - OFFSET) + 1.0
     for sysid in (1, 2):
         summary = json.loads((logs / f"daemon-{sysid}.json").read_text())
         rej, peers = summary["rejected"], summary["peers"]
@@ -158,11 +165,11 @@ def test_clocks_three_seconds_apart_fly_as_one_team(pair: Pair) -> None:
         assert rej["future"] + rej["stale"] <= 20, rej
         assert rej["replay"] == rej["auth"] == rej["decode"] == rej["foreign"] == 0, rej
         assert peers["clock_refused"] == 0 and peers["clock_warnings"] >= 1, peers
-        with (logs / f"ticks-{sysid}.csv").open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["phase"]) >= 1]
+        rows = [r for r in ticks[sysid] if float(r["t"]) >= both + (OFFSET if sysid == 2 else 0.0)]
         alone = sum(1 for r in rows if int(r["N"]) < 2)
-        assert rows and alone <= 0.02 * len(rows), f"sysid {sysid}: {alone} of {len(rows)} ticks alone"
-        print(f"sysid {sysid}: accepted {peers['accepted']}, rejected {rej}, ticks alone {alone}/{len(rows)}")
+        assert len(rows) > 400 and alone <= 0.02 * len(rows), f"sysid {sysid}: {alone} of {len(rows)} ticks alone"
+        print(f"sysid {sysid}: accepted {peers['accepted']}, rejected {rej}, resyncs {peers['clock_resyncs']}, "
+              f"ticks alone {alone}/{len(rows)}, offset seen {seen[sysid][-1].clock_offset:+.3f} s")
 
 
 def test_clock_options_of_vl_sitl_vehicles() -> None:
