@@ -176,7 +176,7 @@ class PeerLink:
         self._extra = {
             "sent": 0, "send_errors": 0, "joins": 0, "leaves": 0,
             "commands": 0, "acks_sent": 0, "ignored": 0, "callback_errors": 0,
-            "clock_refused": 0, "clock_warnings": 0,
+            "clock_warnings": 0,
         }  # fmt: skip
         self._clock_told: dict[int, tuple[float, int]] = {}  # sysid -> (monotonic time told, refusals then)
         self._peers: dict[int, tuple[AgentState, float]] = {}
@@ -372,9 +372,8 @@ class PeerLink:
         with self._lock:
             offs = self._rx.freshness.offsets()
             refused = self._rx.freshness.clock_refusals()
-            self._extra["clock_refused"] = sum(n for n, _ in refused.values())
         t = time.monotonic()
-        out: list[tuple[int, str, float]] = []
+        out: list[tuple[str, float]] = []
         for sysid in sorted(set(offs) | set(refused)):
             n, x = refused.get(sysid, (0, 0.0))
             told_t, told_n = self._clock_told.get(sysid, (-1e9, 0))
@@ -384,16 +383,16 @@ class PeerLink:
                 text = f"peer {sysid} clock {x * 1e-3:+.1f}s: refused"
                 log.warning("peer %d: clock %+.1f s from ours, beyond peers.max_clock_offset = %g s: its states "
                             "are refused (%d so far)", sysid, x * 1e-3, cfg.max_clock_offset_s, n)
-                out.append((sysid, text, x))
+                out.append((text, x))
             elif sysid in offs and abs(offs[sysid]) > cfg.warn_clock_offset_s * 1000:
                 text = f"peer {sysid} clock {offs[sysid] * 1e-3:+.1f}s"
                 log.warning("peer %d: clock %+.2f s from ours (accepted: offset estimated; warning above %g s)",
                             sysid, offs[sysid] * 1e-3, cfg.warn_clock_offset_s)
-                out.append((sysid, text, offs[sysid]))
+                out.append((text, offs[sysid]))
             else:
                 continue
             self._clock_told[sysid] = (t, n)
-        for sysid, text, x in out:
+        for text, x in out:
             with self._lock:
                 self._extra["clock_warnings"] += 1
             self.publish_event(EventCode.WARNING, text[:32], _clamp_i32(round(x)))

@@ -22,7 +22,7 @@ from typing import Any, Final
 
 from . import keyspace
 from .errors import CodecError
-from .freshness import FreshnessConfig, Receiver
+from .freshness import ClockConfig, FreshnessConfig, Receiver
 from .messages import Ack, AckResult, AgentState, CommandCode, OperatorCommand
 from .signing import KeyLike, as_signer
 from .zconfig import undeclare_all
@@ -69,7 +69,7 @@ class Commander:
         self._session = session
         self._signer = as_signer(key)
         self._clock = clock
-        self._rx = Receiver(self._signer, freshness=freshness)
+        self._rx = Receiver(self._signer, freshness=freshness, clocks=ClockConfig())  # agents' clocks differ
         self._cond = threading.Condition()
         self._states: dict[int, AgentState] = {}
         self._acks: dict[int, Ack] = {}

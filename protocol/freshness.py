@@ -1,8 +1,11 @@
 """Replay, staleness and clock checks, and the receiver that counts what it refuses.
 
-Pure: no sockets and no clock of its own; ``now_ms`` (UNIX milliseconds, on the same clock
-as the senders' timestamps -- the autopilots' GPS-disciplined time in flight) is always an
-argument, so the rules are tested without IO and shared by the onboard peer link and the GCS.
+Pure: no sockets and no clock of its own; ``now_ms`` (UNIX milliseconds, the receiver's
+clock -- its autopilot's time in flight) is always an argument, so the rules are tested
+without IO and shared by the onboard peer link and the GCS. Without ``clocks`` every sender
+is taken to be on the receiver's clock; with them (:class:`ClockConfig`) each sender's offset
+is estimated from its states and its messages are judged on its own clock: two autopilots'
+clocks are easily seconds apart (SITL instances under load, a GPS without the time yet).
 
 Ordering rule. Per sender and per message type (a "stream"), a message is accepted only if
 its ``(time_ms, seq)`` is strictly greater, lexicographically, than that of the last one

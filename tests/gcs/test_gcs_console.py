@@ -307,6 +307,17 @@ def test_go_accepted_when_all_ready(team: Swarm, tmp_path: Path, key_file: Path,
         assert cmds[0].epoch > max(4, before[k]) and cmds[0].sender == 255
 
 
+def test_go_reaches_an_agent_whose_clock_is_off(team: Swarm, tmp_path: Path, key_file: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """The command is stamped on one agent's clock; agent 4's is 3 s ahead of it: 4 obeys (it
+    judges a command against its peers' clocks too) and its ack is not refused as future."""
+    late = team.add(4, clock_offset=3.0)
+    code, out, err = gcs(capsys, *base_args(tmp_path, team, key_file), "go")
+    assert code == 0, (out, err)
+    assert all(f"sysid {k}: ACCEPTED" in out for k in (1, 2, 3, 4)), out
+    assert [c.code for c in late.link.take_commands()] == [CommandCode.GO]
+
+
 def test_go_with_an_agent_that_never_acks(team: Swarm, tmp_path: Path, key_file: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     mute = team.add(4, mute=True)

@@ -125,7 +125,8 @@ def test_clocks_three_seconds_apart_fly_as_one_team(pair: Pair) -> None:
     for k in (1, 2):
         seen[k] = seen[k][1:]  # the first may have been sent before its peer reached phase 1
         assert len(seen[k]) >= 40, f"sysid {k}: {len(seen[k])} statuses in 60 s"
-        bad = [(i, s.peers, s.health, s.phase) for i, s in enumerate(seen[k]) if s.peers != 1 or s.health & Health.ALONE]
+        bad = [(i, s.peers, s.health, s.phase) for i, s in enumerate(seen[k])
+               if s.peers != 1 or s.health & Health.ALONE]
         # A state delayed past the 1-s timeout by a stalled process (at 5x: 200 ms of wall time on
         # a shared machine) may cost a status or two; a clock problem would cost every one.
         assert len(bad) <= 2, f"sysid {k}: statuses (index, peers, health, phase) {bad} of {len(seen[k])}"

@@ -258,11 +258,17 @@ def test_peers_seconds_apart_are_live_and_warned_once() -> None:
     link.publish_status(mode=None, health=0, airspeed=0.0, slot_distance=None, peers=1, telemetry_age=None)
     st = decode(pub.sent[-1], KEY)
     assert isinstance(st, Status) and st.clock_peer == 2 and st.clock_offset == pytest.approx(2.99)
+    # A recorder replays 2's states: all refused, the estimate unmoved.
+    for k in range(30):
+        feed_state(link, 2, state(2, k, T0 + 0.1 * k + 3.0 - 0.01))
+    c2 = link.counters()
+    assert c2["replay"] + c2["stale"] - c["stale"] == 30 and c2["replay"] >= 10  # the last second: replay
+    assert link.clock_offsets() == {2: pytest.approx(2.99)}
 
 
 def test_command_stamped_on_a_peers_clock_is_obeyed() -> None:
     """The operator stamps commands on the swarm's clock, i.e. one agent's: 2's, 3 s ahead."""
-    link, clock, _ = make_link()
+    link, _, _ = make_link()
     feed_state(link, 2, state(2, 1, T0 + 3.0))
     feed_cmd(link, OperatorCommand(255, CommandCode.GO, 1, 1, round((T0 + 3.2) * 1000)))
     assert [c.epoch for c in link.take_commands()] == [1]
