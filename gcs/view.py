@@ -10,7 +10,9 @@ The clock follows one agent's states (the *reference*: the first heard, until it
 silent for ``live_s``), because the agents' autopilot clocks may be seconds apart; every
 agent's offset from it is estimated from its states (:class:`protocol.freshness.Freshness`
 with clocks) and its states, statuses and events are judged on its own clock
-(:meth:`SwarmView.clock_offset`). What may move the clock is restricted: only authenticated
+(:meth:`SwarmView.clock_offset`); if more agents are refused for their clocks (beyond
+``clocks.max_offset_ms``) than accepted, the reference was the odd one and another is taken.
+What may move the clock is restricted: only authenticated
 states, on their own key, strictly newer than the last one observed from the same sender. A
 forgery (no valid tag) never reaches it; a replay (not newer) never does either. States are
 observed *before* the freshness check: at start-up the clock falls back to the GCS's UNIX time,
@@ -302,6 +304,18 @@ class SwarmView:
             return
         self._clock_marks[st.sysid] = mark
         if st.sysid != self._ref:
+            fr = self._rx.freshness
+            refused = set(fr.clock_refusals()) - set(fr.offsets())
+            if st.sysid in refused and len(refused) > len(fr.offsets()):
+                # More agents refused for their clock than accepted: the reference is the odd
+                # one (a GPS without the time). Follow this one's clock and learn afresh.
+                log.warning("agents %s refused for their clocks, more than accepted: following %d's clock",
+                            sorted(refused), st.sysid)
+                self._ref = st.sysid
+                fr.reset_clocks()
+                self.clock.reset()
+                self.clock.observe(st.time_s)
+                return
             ref = self._states.get(self._ref) if self._ref is not None else None
             if self._ref is not None and (ref is None or self._wall() - ref[1] <= self.config.live_s):
                 return  # the reference is alive (or was not even accepted yet): keep its clock

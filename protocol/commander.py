@@ -69,7 +69,11 @@ class Commander:
         self._session = session
         self._signer = as_signer(key)
         self._clock = clock
-        self._rx = Receiver(self._signer, freshness=freshness, clocks=ClockConfig())  # agents' clocks differ
+        # The agents' clocks differ: acks are judged on each one's; a caller who widened the
+        # window (to take whatever it hears) must not be narrowed by the offset limit.
+        fc = freshness or FreshnessConfig()
+        limit = max(ClockConfig.max_offset_ms, fc.stale_ms, fc.future_ms)
+        self._rx = Receiver(self._signer, freshness=freshness, clocks=ClockConfig(max_offset_ms=limit))
         self._cond = threading.Condition()
         self._states: dict[int, AgentState] = {}
         self._acks: dict[int, Ack] = {}

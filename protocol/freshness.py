@@ -121,7 +121,8 @@ class Freshness:
     Rules, per sender:
 
     * ``|stamp - now| > max_offset_ms``: refused (``future`` or ``stale``), counted in
-      :meth:`clock_refusals`; the estimate is never touched.
+      :meth:`clock_refusals` unless it is not newer than the last accepted (a replay); the
+      estimate is never touched.
     * first state: the estimate starts at its ``x``. For ``window_ms`` after that (warm-up) a
       state ahead of the estimate raises it whatever the step (the warm-up also lasts
       ``warmup_states`` states: our own clock may jump while it starts), so a first state that was a
@@ -200,8 +201,9 @@ class Freshness:
         cfg = self.clocks
         assert cfg is not None
         if abs(x) > cfg.max_offset_ms:
-            n, _ = self._clock_refused.get(sender, (0, 0.0))
-            self._clock_refused[sender] = (n + 1, float(x))
+            if newer:  # a replay (never newer) says nothing of the sender's clock
+                n, _ = self._clock_refused.get(sender, (0, 0.0))
+                self._clock_refused[sender] = (n + 1, float(x))
             raise CodecError("future" if x > 0 else "stale",
                              f"clock offset {x / 1000:+.1f} s beyond {cfg.max_offset_ms / 1000:g} s")  # fmt: skip
         est = self._offsets.get(sender)
@@ -245,6 +247,13 @@ class Freshness:
         clock): every sender's offset is that much smaller. Marks are the senders' own."""
         for est in self._offsets.values():
             est.shift(-delta_ms)
+
+    def reset_clocks(self) -> None:
+        """Forget every offset estimate and clock refusal (our clock changed beyond recognition:
+        a ground station now follows another agent's). Marks stay: replays are still refused."""
+        self._offsets.clear()
+        self._bad_since.clear()
+        self._clock_refused.clear()
 
     def forget(self, sender: int) -> None:
         """Drop every stream and the clock estimate of ``sender`` (e.g. after it left)."""
