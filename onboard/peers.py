@@ -163,7 +163,9 @@ class PeerLink:
         self._lock = threading.Lock()
         self._rx = Receiver(
             self._signer,
-            team=config.team,
+            # Our own sysid is not a peer: a state on it is someone replaying ours (or a
+            # confused key holder), refused as foreign before it could pass for a clock.
+            team=None if config.team is None else config.team - {config.sysid},
             operators=config.operators,
             freshness=FreshnessConfig(
                 stale_ms=round(config.stale_s * 1000), future_ms=round(config.future_s * 1000)
