@@ -20,9 +20,22 @@ Behaviour follows what DESIGN.md records from ArduPlane 4.7-dev SITL:
   circles it (``param3`` radius, ``param4`` nonzero = counter-clockwise);
 * ``MAV_CMD_DO_CHANGE_SPEED`` sets the cruise airspeed, which a GUIDED_CHANGE_SPEED
   override masks while it is active;
-* start-up: no position (lat/lon 0) until the estimator has settled (``settle_s``, about
-  20 s), arming refused until ``settle_s + arm_delay_s`` (about 25 s) unless forced;
-* TAKEOFF mode + arm: climb on the current heading to ``TKOFF_ALT`` then circle there.
+* start-up as measured on ArduPlane SITL 4.7 (bench/arduplane_compare.py): ready 1.7 s after
+  boot; lat/lon 0, then for half a second metres from (0, 0) (the estimator without an
+  origin), then the position with a 3D fix at ``settle_s`` (9.5 s); HOME_POSITION a second
+  later; arming refused ("Gyros inconsistent") until ``settle_s + arm_delay_s`` (23.1 s)
+  unless forced;
+* TAKEOFF mode + arm: 0.9 s later the ground roll (7.5 m/s²), lift-off at 16 m/s, a climb at
+  full throttle (9.5 m/s, the airspeed up to 1.25 AIRSPEED_CRUISE) wings level below 10 m then
+  towards a loiter point ``TKOFF_DIST`` (200 m) ahead; at ``TKOFF_ALT`` (an INT16: whole
+  metres) the climb stops with ArduPlane's overshoot (about 10 m) and the aircraft circles that
+  point at WP_LOITER_RAD and AIRSPEED_CRUISE;
+* circles (LOITER, RTL, GUIDED points, after TAKEOFF) are flown by ArduPlane's L1 loiter law
+  (AP_L1_Control::update_loiter, NAVL1_PERIOD 15 of plane.parm, damping 0.75): with the turn
+  efficiency of the airframe the steady radius is 10-15 m more than asked (DO_REPOSITION
+  radius 60: 75 m at 22 m/s, 69 m at 15 m/s, as ArduPlane);
+* altitude (TECS): the demand filtered (2 s), then a 3.2 s loop within TECS_CLMB_MAX /
+  TECS_SINK_MAX (5 m/s): +20 m takes 5.9 s to 63 %, 9.2 s to 90 %, as ArduPlane.
 
 GCS failsafe, as in ArduPlane's ``Plane::check_long_failsafe`` and
 ``Plane::failsafe_long_on_event`` (ArduPlane/system.cpp and events.cpp):
@@ -31,7 +44,10 @@ GCS failsafe, as in ArduPlane's ``Plane::check_long_failsafe`` and
   GCS sysid parameter (``MAV_GCS_SYSID`` in 4.7, ``SYSID_MYGCS`` before; default 255)
   reset the timer; heartbeats from any other sysid (another vehicle, a companion that
   heartbeats with its own sysid) do not count;
-* the failsafe can only fire after such a heartbeat has been seen once (never-seen guard);
+* the timer starts when the autopilot is ready (1.7 s after boot: ArduPlane's init_ardupilot
+  resets ``failsafe.last_heartbeat_ms``), so with ``FS_GCS_ENABL`` set and no GCS yet it fires
+  on the ground ("GCS Failsafe On: RTL", seen on ArduPlane SITL: RTL, still RTL once the
+  heartbeats arrive);
 * ``FS_GCS_ENABL``: 0 off, 1 heartbeat, 2 RADIO_STATUS remote RSSI (never received by the
   stub, so it never fires), 3 heartbeat but only in AUTO;
 * the timeout is ``FS_LONG_TIMEOUT`` (s, default 5). ArduPlane has no ``FS_GCS_TIMEOUT``
@@ -114,7 +130,7 @@ PT_INT8, PT_INT16, PT_INT32, PT_REAL32 = 2, 4, 6, 9
 PARAM_DEFAULTS: dict[str, tuple[float, int, str]] = {
     "MAV_SYSID": (1, PT_INT16, "this vehicle's MAVLink system id (applied at reboot)"),
     "MAV_GCS_SYSID": (255, PT_INT16, "sysid whose heartbeats feed the GCS failsafe"),
-    "TKOFF_ALT": (50.0, PT_REAL32, "TAKEOFF mode target altitude above home, m"),
+    "TKOFF_ALT": (50, PT_INT16, "TAKEOFF mode target altitude above home, whole m"),
     "WP_LOITER_RAD": (60, PT_INT16, "loiter radius, m; negative = counter-clockwise"),
     "RTL_RADIUS": (0, PT_INT16, "RTL loiter radius, m; 0 = WP_LOITER_RAD"),
     "RTL_ALTITUDE": (100.0, PT_REAL32, "RTL altitude above home, m; -1 = current"),
@@ -122,8 +138,9 @@ PARAM_DEFAULTS: dict[str, tuple[float, int, str]] = {
     "AIRSPEED_MAX": (30, PT_INT16, "maximum commanded airspeed, m/s"),
     "AIRSPEED_CRUISE": (22.0, PT_REAL32, "cruise airspeed, m/s"),
     "ROLL_LIMIT_DEG": (45.0, PT_REAL32, "maximum bank angle, deg"),
-    "TECS_CLMB_MAX": (4.0, PT_REAL32, "maximum climb rate, m/s"),
-    "TECS_SINK_MAX": (4.0, PT_REAL32, "maximum sink rate, m/s"),
+    "TECS_CLMB_MAX": (5.0, PT_REAL32, "maximum climb rate, m/s"),
+    "TECS_SINK_MAX": (5.0, PT_REAL32, "maximum sink rate, m/s"),
+    "NAVL1_PERIOD": (15.0, PT_REAL32, "L1 period, s (plane.parm's 15; ArduPlane's default 17)"),
     "FS_GCS_ENABL": (0, PT_INT8, "GCS failsafe: 0 off, 1 heartbeat, 2 RSSI, 3 heartbeat in AUTO"),
     "FS_LONG_TIMEOUT": (5.0, PT_REAL32, "long (and GCS) failsafe timeout, s"),
     "FS_LONG_ACTN": (0, PT_INT8, "long failsafe action: 0 continue, 1 RTL, 2 glide, 3 chute"),
@@ -198,6 +215,16 @@ class Autopilot:
     """
 
     PHYSICS_DT = 0.02  # s, largest model step; advance_to() sub-steps to it
+    READY_S = 1.7  # s from boot to "ArduPilot Ready": the GCS failsafe timer starts there
+    HOME_DELAY_S = 1.0  # s from the position to HOME_POSITION
+    NO_ORIGIN_S = 0.5  # s before the position when lat/lon are metres from (0, 0)
+    TAKEOFF_DELAY_S = 0.9  # s from arming in TAKEOFF to the ground roll
+    TAKEOFF_LVL_ALT = 10.0  # m: wings level below (ArduPlane TKOFF_LVL_ALT)
+    TAKEOFF_DIST = 200.0  # m ahead of the start: the point TAKEOFF circles (TKOFF_DIST)
+    TAKEOFF_SPEED_RATIO = 1.25  # full-throttle climb airspeed / AIRSPEED_CRUISE (27.5 seen)
+    ALT_DEMAND_TAU = 2.0  # s, TECS's height demand filter
+    ALT_TAU = 3.2  # s, the height loop
+    L1_DAMPING = 0.75
 
     def __init__(
         self,
@@ -211,8 +238,8 @@ class Autopilot:
         seed: int | None = None,
         boot_time: float = 0.0,
         unix_epoch: float = 1_700_000_000.0,
-        settle_s: float = 20.0,
-        arm_delay_s: float = 5.0,
+        settle_s: float = 9.5,
+        arm_delay_s: float = 13.6,
         params: dict[str, float] | None = None,
     ) -> None:
         self.sysid = sysid
@@ -254,6 +281,8 @@ class Autopilot:
         self._cruise = self.params["AIRSPEED_CRUISE"]
         self._takeoff_heading = st.heading
         self._takeoff_done = False
+        self._takeoff_armed_at: float | None = None
+        self._alt_dem = st.alt  # TECS's filtered height demand
         # GUIDED overrides (None = not active); cleared on a mode change.
         self._ov_speed: float | None = None
         self._ov_speed_accel = 0.0
@@ -266,8 +295,8 @@ class Autopilot:
         self._ov_bank_max: float | None = None
         self._forced_roll = 0.0  # SET_ATTITUDE_TARGET; not cleared by a mode change, as in ArduPlane
         self._forced_roll_t = -math.inf
-        # GCS failsafe.
-        self._gcs_last_seen: float | None = None
+        # GCS failsafe: the timer starts at "ready", heartbeat or not.
+        self._gcs_last_seen: float | None = boot_time + min(self.READY_S, settle_s)
         self.failsafe = False
         self.text(6, "ArduPlane V4.7.0-dev (vlswarm stub)")
 
@@ -284,7 +313,7 @@ class Autopilot:
         return self._since_boot(now) >= self.settle_s
 
     def _gps_fix(self) -> bool:
-        return not self.gps_lost and self._since_boot() >= min(2.0, self.settle_s)
+        return not self.gps_lost and self._since_boot() >= self.settle_s
 
     def _apply_params(self) -> None:
         """Push the parameters that shape the airframe's envelope into the model."""
@@ -313,8 +342,11 @@ class Autopilot:
         name = PARAM_ALIASES.get(name, name)
         if name not in self.params or not _finite(value):
             return False
-        if self._param_type[name] != PT_REAL32:
+        ptype = self._param_type[name]
+        if ptype == PT_INT32:
             value = float(round(value))
+        elif ptype != PT_REAL32:
+            value = float(math.trunc(value))  # ArduPlane: TKOFF_ALT 60.7 reads back 60
         self.params[name] = float(value)
         if hasattr(self, "model"):
             self._apply_params()
@@ -385,7 +417,10 @@ class Autopilot:
             self._takeoff_heading = st.heading
             self._takeoff_done = False
             self._target_alt = self.home[2] + self.params["TKOFF_ALT"]
+            d = self.TAKEOFF_DIST
+            self._target_ne = (st.north + d * math.cos(st.heading), st.east + d * math.sin(st.heading))
             self._radius, self._ccw = r, ccw
+            self._takeoff_armed_at = self.now if self.armed else None
         elif m in (Mode.MANUAL, Mode.FBWA):
             self._target_alt = st.alt
         self.text(6, f"Flight mode {m.name}")
@@ -415,11 +450,12 @@ class Autopilot:
                 return MavResult.ACCEPTED
             checks = self.params["ARMING_CHECK"] != 0
             if not force and self._since_boot(now) < self.settle_s + self.arm_delay_s and checks:
-                self.text(3, "PreArm: AHRS: waiting for home")
+                self.text(3, "Arm: Gyros inconsistent")
                 return MavResult.FAILED
             if not self.home_set:
                 self._set_home_here()
             self.armed = True
+            self._takeoff_armed_at = now
             self.text(6, "Arming motors")
             return MavResult.ACCEPTED
         if p[0] == 0.0:
@@ -614,7 +650,7 @@ class Autopilot:
             self.now += max(dt, 0.0)
             return
         self.now += dt
-        if not self.home_set and self.position_valid():
+        if not self.home_set and self._since_boot() >= self.settle_s + min(self.HOME_DELAY_S, self.settle_s):
             self._set_home_here()
         if not self.failsafe and self._gcs_last_seen is not None:  # else it cannot fire
             self._check_failsafe()
@@ -668,20 +704,39 @@ class Autopilot:
         return max(-bank_max, min(bank_max, bank))
 
     def _loiter_bank(self, bank_max: float) -> float:
-        """Bank command that converges onto the circle (target, radius, direction)."""
+        """Bank command onto the circle (target, radius, direction): ArduPlane's L1 loiter
+        (AP_L1_Control::update_loiter), capture by the L1 law outside the circle, then a PD
+        on the radial error plus the centripetal demand V²/d; the bank is atan(a/g)."""
         st = self.model.state
+        period = max(self.params["NAVL1_PERIOD"], 1.0)
+        zeta = self.L1_DAMPING
+        omega = _TWO_PI / period
+        kx, kv, k_l1 = omega * omega, 2.0 * zeta * omega, 4.0 * zeta * zeta
         cn, ce = self._target_ne
-        dn, de = st.north - cn, st.east - ce
-        d = math.hypot(dn, de)
-        sgn = -1.0 if self._ccw else 1.0
+        an, ae = st.north - cn, st.east - ce  # centre -> aircraft
+        d = math.hypot(an, ae)
+        vn, ve, _ = self.model.ground_velocity
+        gs = max(math.hypot(vn, ve), 1.0)
+        if d > 0.1:
+            un, ue = an / d, ae / d
+        else:
+            un, ue = vn / gs, ve / gs
+        l1_dist = zeta * period * gs / math.pi
+        xtrack_vel_cap = un * ve - ue * vn  # across the radial (positive: clockwise)
+        ltrack_vel_cap = -(vn * un + ve * ue)  # along the radial, inbound
+        nu = max(-math.pi / 2, min(math.pi / 2, math.atan2(xtrack_vel_cap, ltrack_vel_cap)))
+        acc_cap = k_l1 * gs * gs / l1_dist * math.sin(nu)
         r = self._radius
-        if d < 1e-6:
-            return 0.0
-        beta = math.atan2(de, dn)
-        course_des = beta + sgn * (math.pi / 2.0 + math.atan(3.0 * (d - r) / r))
-        v = max(st.airspeed, 1.0)
-        ff = sgn * v / r if d < 2.0 * r else 0.0
-        return self._turn_to(course_des, True, bank_max, ff)
+        direction = -1.0 if self._ccw else 1.0
+        xtrack_err = d - r
+        acc_pd = xtrack_err * kx - ltrack_vel_cap * kv
+        vel_tangent = xtrack_vel_cap * direction
+        if ltrack_vel_cap < 0.0 and vel_tangent < 0.0:
+            acc_pd = max(acc_pd, 0.0)  # flying the wrong way: never turn further out
+        acc_ctr = vel_tangent * vel_tangent / max(0.5 * r, r + xtrack_err)
+        acc_circ = direction * (acc_pd + acc_ctr)
+        acc = acc_cap if xtrack_err > 0.0 and direction * acc_cap < direction * acc_circ else acc_circ
+        return max(-bank_max, min(bank_max, math.atan(acc / G)))
 
     def _guidance(self, dt: float) -> None:
         model = self.model
@@ -697,6 +752,7 @@ class Autopilot:
             else:
                 self._ov_speed = ov_speed = self._ov_speed_target
         cmd.airspeed = ov_speed if ov_speed is not None else self._cruise
+        cmd.takeoff = False
         alt_target = self._target_alt
         if not self.armed:
             cmd.throttle = False
@@ -704,22 +760,35 @@ class Autopilot:
             cmd.climb_rate = 0.0
             return
         if st.on_ground:
-            # Only TAKEOFF mode starts a take-off roll; elsewhere the engine idles.
-            cmd.throttle = self.mode == Mode.TAKEOFF
+            # Only TAKEOFF mode starts a take-off roll, a second after arming; elsewhere the
+            # engine idles.
+            t_arm = self._takeoff_armed_at
+            cmd.throttle = (self.mode == Mode.TAKEOFF and t_arm is not None
+                            and self.now - t_arm >= self.TAKEOFF_DELAY_S)
             cmd.bank = 0.0
-            cmd.climb_rate = self.model.params.climb_max if cmd.throttle else 0.0
+            cmd.climb_rate = self.model.params.takeoff_climb if cmd.throttle else 0.0
+            cmd.takeoff = cmd.throttle
             cmd.airspeed = max(cmd.airspeed, self.model.params.airspeed_min)
+            self._alt_dem = st.alt
             return
         cmd.throttle = True
         m = self.mode
         if m == Mode.TAKEOFF:
+            if not self._takeoff_done and st.alt >= alt_target:
+                self._takeoff_done = True
+                self._alt_dem = alt_target  # level off: TECS on TKOFF_ALT at once
             if not self._takeoff_done:
-                cmd.bank = self._turn_to(self._takeoff_heading, False, math.radians(10.0))
-                if st.alt >= alt_target - 2.0:
-                    self._takeoff_done = True
-                    self._target_ne = (st.north, st.east)
-            else:
-                cmd.bank = self._loiter_bank(bank_max)
+                # Full throttle and the take-off pitch: the climb is not TECS's.
+                cmd.takeoff = True
+                cmd.climb_rate = self.model.params.takeoff_climb
+                cmd.airspeed = min(self.TAKEOFF_SPEED_RATIO * self._cruise, self.model.params.airspeed_max)
+                self._alt_dem = st.alt
+                if st.alt - self.home[2] < self.TAKEOFF_LVL_ALT:
+                    cmd.bank = self._turn_to(self._takeoff_heading, False, math.radians(10.0))
+                else:
+                    cmd.bank = self._loiter_bank(bank_max)
+                return
+            cmd.bank = self._loiter_bank(bank_max)
         elif m in (Mode.LOITER, Mode.RTL, Mode.AUTO):
             cmd.bank = self._loiter_bank(bank_max)
         elif m == Mode.GUIDED:
@@ -742,8 +811,10 @@ class Autopilot:
             cmd.bank = math.radians(15.0)
         else:  # MANUAL / FBWA without sticks: wings level
             cmd.bank = 0.0
-        # Altitude: first order (2 s) within the climb/sink limits.
-        cmd.climb_rate = (alt_target - st.alt) / 2.0
+        # Altitude as TECS: the demand filtered, then a proportional loop; the model clamps it
+        # to the climb/sink limits and lags it.
+        self._alt_dem += (alt_target - self._alt_dem) * (1.0 - math.exp(-dt / self.ALT_DEMAND_TAU))
+        cmd.climb_rate = (self._alt_dem - st.alt) / self.ALT_TAU
 
     # ------------------------------------------------------------------ outputs
     def truth(self) -> tuple[float, float, float]:

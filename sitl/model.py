@@ -5,11 +5,15 @@ AMSL metres); conversion to geodetic coordinates is done with :mod:`pymap3d` by
 :meth:`FixedWingModel.geodetic`. The model is deliberately simple but exposes the
 control problems a real fixed-wing has:
 
-* airspeed follows its command with a first-order lag and is clamped to
-  ``[airspeed_min, airspeed_max]`` (it cannot hover, it cannot be made arbitrarily fast);
-* turns are coordinated: the bank angle follows its command at a limited roll rate and is
-  clamped to ``bank_max``; the turn rate is ``g·tan(bank)/V`` (so the radius is
-  ``V²/(g·tan bank)``);
+* airspeed follows its command as ArduPlane's TECS does (a second order whose acceleration
+  is bounded, faster up with the throttle than down with the drag; the legacy first-order lag
+  when ``airspeed_omega`` is 0) and is clamped to ``[airspeed_min, airspeed_max]`` (it cannot
+  hover, it cannot be made arbitrarily fast); speeding up costs altitude and slowing down
+  gives some back (``energy_exchange``);
+* the bank angle follows its command after a dead time, as a rate-limited second order, and
+  is clamped to ``bank_max``; the turn rate is ``turn_efficiency·g·tan(bank)/V`` (ArduPlane
+  SITL's plane model gets 0.72 of a coordinated turn, so its radius is
+  ``V²/(0.72·g·tan bank)``);
 * the climb rate follows its command with a short lag and is clamped to
   ``[-sink_max, climb_max]``;
 * the ground velocity is the air velocity plus a constant wind;
@@ -19,6 +23,7 @@ control problems a real fixed-wing has:
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,22 +38,41 @@ class ModelParams:
 
     airspeed_min: float = 10.0  # m/s; below this the wing stalls, so the model never goes under
     airspeed_max: float = 30.0  # m/s
-    airspeed_tau: float = 3.0  # s; 22 -> 28 m/s in ~10 s, as measured on ArduPlane SITL
+    airspeed_tau: float = 3.0  # s; the first-order lag used when airspeed_omega is 0
+    # TECS-like airspeed response: a second order of this natural frequency (rad/s) and damping
+    # whose acceleration is bounded by accel_max (throttle) and decel_max (drag). ArduPlane SITL
+    # (plane.parm, default TECS), GUIDED_CHANGE_SPEED 15 -> 18: 63 % in 1.4 s, a peak 0.5 above;
+    # 18 -> 13: 63 % in 6.2 s, 90 % in 10.3 s (about 0.5 m/s² of deceleration), 0.4 below.
+    airspeed_omega: float = 1.1
+    airspeed_zeta: float = 0.5
+    accel_max: float = 2.0  # m/s² (twice that in the full-throttle take-off climb: 3.5-4 seen)
+    # m/s² at drag_ref_speed, as the drag with V²: ArduPlane slowed 18 -> 13 at 0.5 m/s², and
+    # 27.5 -> 22.5 after its take-off at 1.2-1.3 m/s².
+    decel_max: float = 0.5
+    drag_ref_speed: float = 16.0  # m/s
+    # Vertical speed lost per unit of V·dV/dt / g: the pitch trades height for speed before the
+    # throttle catches up (ArduPlane lost 2-4 m in those speed steps), and gives back height when
+    # slowing down unless a descent (over 1 m/s) is asked: then TECS spends the excess, as after
+    # ArduPlane's take-off overshoot. 0 = none.
+    energy_exchange: float = 1.0
     bank_max: float = math.radians(45.0)  # ArduPlane ROLL_LIMIT_DEG default
-    bank_rate_max: float = math.radians(60.0)  # rad/s, roll-in rate
-    climb_max: float = 4.0  # m/s; ArduPlane SITL climbs ~3-4 m/s for an altitude step
-    sink_max: float = 4.0  # m/s
+    bank_rate_max: float = math.radians(90.0)  # rad/s; ArduPlane RLL2SRV_RMAX (75 deg/s seen)
+    climb_max: float = 5.0  # m/s; ArduPlane TECS_CLMB_MAX default
+    sink_max: float = 5.0  # m/s; ArduPlane TECS_SINK_MAX default
     climb_tau: float = 1.0  # s, lag of the vertical speed on its command
-    takeoff_accel: float = 3.0  # m/s², ground roll acceleration
+    takeoff_accel: float = 7.5  # m/s², ground roll (ArduPlane SITL: 0.6 -> 16 m/s in 2 s)
+    rotate_speed: float = 16.0  # m/s, lift-off (never below airspeed_min)
+    takeoff_climb: float = 9.5  # m/s, full-throttle climb of TAKEOFF (ArduPlane: 9.3-9.8)
     # Turn rate per g·tan(bank)/V: 1 for a coordinated turn; ArduPlane SITL's plane model gets
-    # 0.73-0.75 of it (25 deg at 15.3 m/s turned at 12.5 deg/s, not 17.1).
-    turn_efficiency: float = 1.0
+    # 0.713-0.718 of it (forced rolls of 20/25/30 deg at 15 m/s: 9.7/12.5/15.5 deg/s).
+    turn_efficiency: float = 0.715
     # Roll response: 0 = the bank slews at bank_rate_max straight to its command; > 0 = a second
-    # order of this natural frequency (rad/s) and damping, still rate-limited. ArduPlane SITL's
-    # step 0 -> 25 deg: 0.1 s dead, 17 deg at 0.3 s, a peak of 30 deg at 0.6 s, settled by 1.2 s
-    # (omega 7, zeta 0.45).
-    roll_omega: float = 0.0
+    # order of this natural frequency (rad/s) and damping, still rate-limited, after roll_delay s.
+    # ArduPlane SITL's step 0 -> 25 deg: 0.1 s dead, 63 % at 0.38 s, a peak of 30 deg at 0.7 s,
+    # 23 deg at 1.3 s.
+    roll_omega: float = 5.5
     roll_zeta: float = 0.45
+    roll_delay: float = 0.1  # s
 
 
 @dataclass(slots=True)
@@ -61,8 +85,10 @@ class ModelState:
     heading: float = 0.0  # rad, true heading of the airframe, clockwise from north
     bank: float = 0.0  # rad, positive right wing down (turning right)
     bank_rate: float = 0.0  # rad/s (the second-order roll response)
+    accel: float = 0.0  # m/s², rate of change of the airspeed (the second-order response)
     airspeed: float = 0.0  # m/s
-    vz_up: float = 0.0  # m/s, positive up
+    vz_up: float = 0.0  # m/s, positive up: the climb the altitude loop is flying
+    vz_true: float = 0.0  # m/s, the actual vertical speed: vz_up less the energy exchange
     on_ground: bool = True
 
 
@@ -74,6 +100,7 @@ class ModelCommand:
     bank: float = 0.0  # rad (clamped by the model)
     climb_rate: float = 0.0  # m/s, positive up (clamped by the model)
     throttle: bool = False  # False: engine off -> glides down at sink_max once airborne
+    takeoff: bool = False  # full-throttle take-off climb: up to takeoff_climb, not climb_max
 
 
 @dataclass
@@ -99,6 +126,19 @@ class FixedWingModel:
     def __post_init__(self) -> None:
         if self.state.alt == 0.0:
             self.state.alt = self.home_alt
+        self._t = 0.0  # s of model time: the clock of the roll dead time
+        self._bank_queue: deque[tuple[float, float]] = deque()  # (time, bank command)
+        self._bank_out = 0.0
+
+    def _delayed_bank(self, b_cmd: float, dt: float) -> float:
+        """The bank command given ``roll_delay`` seconds ago."""
+        self._t = t = self._t + dt
+        q = self._bank_queue
+        q.append((t, b_cmd))
+        horizon = t - self.params.roll_delay + 1e-9
+        while q and q[0][0] <= horizon:
+            self._bank_out = q.popleft()[1]
+        return self._bank_out
 
     # ------------------------------------------------------------------ dynamics
     def step(self, dt: float) -> None:
@@ -113,16 +153,30 @@ class FixedWingModel:
         # locals, by the very expressions of the model, and written back once.
         v_min, v_max, climb_max, sink_max = p.airspeed_min, p.airspeed_max, p.climb_max, p.sink_max
         throttle = c.throttle
-        # Airspeed: first-order towards the clamped command. Exact discretisation so that
-        # large steps (the lockstep simulator) stay stable.
         v_cmd = min(max(c.airspeed, v_min), v_max) if throttle else v_min
-        a = 1.0 - math.exp(-dt / p.airspeed_tau)
         v = s.airspeed
-        v += (v_cmd - v) * a
-        v = min(max(v, v_min), v_max)
-        # Bank: rate-limited towards the clamped command.
+        if p.airspeed_omega > 0.0:
+            # TECS-like: second order, acceleration bounded (semi-implicit Euler: stable for
+            # the lockstep simulator's 0.02 s steps).
+            w = p.airspeed_omega
+            acc = s.accel + (w * w * (v_cmd - v) - 2.0 * p.airspeed_zeta * w * s.accel) * dt
+            up = p.accel_max * (2.0 if c.takeoff else 1.0)
+            down = p.decel_max * (v / p.drag_ref_speed) ** 2
+            acc = min(max(acc, -down), up)
+            v_new = min(max(v + acc * dt, v_min), v_max)
+            acc = (v_new - v) / dt
+        else:
+            # First order towards the clamped command, exact discretisation.
+            v_new = v + (v_cmd - v) * (1.0 - math.exp(-dt / p.airspeed_tau))
+            v_new = min(max(v_new, v_min), v_max)
+            acc = 0.0
+        s.accel = acc
+        v = v_new
+        # Bank: the command after the dead time, rate-limited towards it.
         bank_max = p.bank_max
         b_cmd = min(max(c.bank, -bank_max), bank_max)
+        if p.roll_delay > 0.0:
+            b_cmd = self._delayed_bank(b_cmd, dt)
         bank = s.bank
         if p.roll_omega > 0.0:
             w = p.roll_omega
@@ -135,23 +189,32 @@ class FixedWingModel:
             max_db = p.bank_rate_max * dt
             bank += min(max(db, -max_db), max_db)
         # Vertical speed: lag then clamp; without throttle the aircraft glides down.
+        if c.takeoff:
+            climb_max = max(climb_max, p.takeoff_climb)
         vz_cmd = min(max(c.climb_rate, -sink_max), climb_max) if throttle else -sink_max
         vz = s.vz_up
         vz += (vz_cmd - vz) * (1.0 - math.exp(-dt / p.climb_tau))
         vz = min(max(vz, -sink_max), climb_max)
-        # Coordinated turn: psi_dot = g tan(phi) / V.
+        # Energy exchange: the height the pitch gives away to speed up (and takes back).
+        # Not in the full-throttle take-off climb: there the thrust pays for both.
+        exchange = 0.0 if c.takeoff else p.energy_exchange * v * acc / G
+        if exchange < 0.0 and vz_cmd < -1.0:
+            exchange = 0.0
+        vz_h = vz - exchange
+        # Turn: psi_dot = eff g tan(phi) / V (eff = 1: coordinated).
         heading = (s.heading + p.turn_efficiency * G * math.tan(bank) / v * dt) % (2.0 * math.pi)
         # Horizontal airspeed is V cos(gamma); ground velocity adds the wind.
-        v_h = math.sqrt(max(v**2 - vz**2, 0.0))
+        v_h = math.sqrt(max(v**2 - vz_h**2, 0.0))
         s.north += (v_h * math.cos(heading) + self.wind_north) * dt
         s.east += (v_h * math.sin(heading) + self.wind_east) * dt
-        alt = s.alt + vz * dt
+        alt = s.alt + vz_h * dt
         s.airspeed, s.bank, s.vz_up, s.heading, s.alt = v, bank, vz, heading, alt
+        s.vz_true = vz_h
         if alt <= self.home_alt:  # touched the ground (crash or glide to the ground)
             s.alt = self.home_alt
             s.on_ground = True
             s.airspeed = 0.0
-            s.vz_up = 0.0
+            s.vz_up = s.vz_true = s.accel = s.bank_rate = 0.0
             s.bank = 0.0
 
     def _step_ground(self, dt: float) -> None:
@@ -163,7 +226,7 @@ class FixedWingModel:
             s.airspeed = min(s.airspeed + p.takeoff_accel * dt, p.airspeed_max)
         s.north += s.airspeed * math.cos(s.heading) * dt
         s.east += s.airspeed * math.sin(s.heading) * dt
-        if c.throttle and s.airspeed >= p.airspeed_min and c.climb_rate > 0.0:
+        if c.throttle and s.airspeed >= max(p.rotate_speed, p.airspeed_min) and c.climb_rate > 0.0:
             s.on_ground = False
 
     # ------------------------------------------------------------------ outputs
@@ -173,11 +236,11 @@ class FixedWingModel:
         s = self.state
         if s.on_ground:
             return (s.airspeed * math.cos(s.heading), s.airspeed * math.sin(s.heading), 0.0)
-        v_h = math.sqrt(max(s.airspeed**2 - s.vz_up**2, 0.0))
+        v_h = math.sqrt(max(s.airspeed**2 - s.vz_true**2, 0.0))
         return (
             v_h * math.cos(s.heading) + self.wind_north,
             v_h * math.sin(s.heading) + self.wind_east,
-            s.vz_up,
+            s.vz_true,
         )
 
     @property
@@ -194,7 +257,7 @@ class FixedWingModel:
         s = self.state
         if s.airspeed < 1.0:
             return 0.0
-        return math.asin(max(-1.0, min(1.0, s.vz_up / s.airspeed)))
+        return math.asin(max(-1.0, min(1.0, s.vz_true / s.airspeed)))
 
     def geodetic(self, north: float | None = None, east: float | None = None,
                  alt: float | None = None) -> tuple[float, float, float]:
@@ -219,9 +282,10 @@ class FixedWingModel:
         return (float(dn), float(de), float(du) * 1.5)
 
 
-def turn_radius(airspeed: float, bank: float) -> float:
-    """Radius (m) of a coordinated level turn at ``airspeed`` (m/s) and ``bank`` (rad)."""
-    return airspeed**2 / (G * math.tan(bank))
+def turn_radius(airspeed: float, bank: float, efficiency: float = 1.0) -> float:
+    """Radius (m) of a level turn at ``airspeed`` (m/s) and ``bank`` (rad); ``efficiency`` is
+    the turn rate per g·tan(bank)/V (1: coordinated, ModelParams.turn_efficiency)."""
+    return airspeed**2 / (efficiency * G * math.tan(bank))
 
 
 def wind_components(speed: float, direction_from_deg: float) -> tuple[float, float]:
