@@ -225,6 +225,7 @@ class Autopilot:
     ALT_DEMAND_TAU = 2.0  # s, TECS's height demand filter
     ALT_TAU = 3.2  # s, the height loop
     L1_DAMPING = 0.75
+    HEADING_TAU = 1.5  # s
 
     def __init__(
         self,
@@ -694,11 +695,12 @@ class Autopilot:
 
     def _turn_to(self, course_des: float, use_cog: bool, bank_max: float,
                  ff_rate: float = 0.0) -> float:
-        """Bank command to turn onto ``course_des`` (rad), first order with ~2.5 s."""
+        """Bank command to turn onto ``course_des`` (rad): a first order of HEADING_TAU s once
+        the airframe's turn efficiency is counted (ArduPlane's GUIDED heading hold: 1.1-1.8 s)."""
         st = self.model.state
         cur = self.model.course if use_cog else st.heading
         err = (course_des - cur + math.pi) % _TWO_PI - math.pi  # _wrap_pi
-        rate = ff_rate + err / 2.5
+        rate = (ff_rate + err / self.HEADING_TAU) / max(self.model.params.turn_efficiency, 0.1)
         v = max(st.airspeed, 1.0)
         bank = math.atan(v * rate / G)
         return max(-bank_max, min(bank_max, bank))
@@ -840,6 +842,11 @@ class Autopilot:
         glat, glon, galt = m.geodetic(*self.estimate_local())
         vn, ve, vu = m.ground_velocity
         lat, lon = (glat, glon) if valid else (0.0, 0.0)
+        if not valid and fix is False and self.settle_s > self.NO_ORIGIN_S and not self.gps_lost \
+                and since >= self.settle_s - self.NO_ORIGIN_S:
+            # The estimator before its origin: metres from (0, 0) (ArduPlane: 1.05e-4 deg).
+            dn, de, _ = self.estimate_local()
+            lat, lon = (dn + 30.0) / 111_320.0, de / 111_320.0
         alt = galt if valid else 0.0
         return Telemetry(
             time_s=self.now,

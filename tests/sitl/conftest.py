@@ -163,6 +163,7 @@ def swarm_factory() -> Iterator[Callable[..., SwarmThread]]:
 
     def make(n: int = 1, speedup: float = SPEEDUP, **kw) -> SwarmThread:
         kw.setdefault("settle_s", 5.0)
+        kw.setdefault("arm_delay_s", 5.0)  # ArduPlane's 13.6 s more is not what these tests test
         base = free_base_port(n)
         h = SwarmThread(Swarm(n, base_port=base, speedup=speedup, **kw)).start()
         started.append(h)
@@ -190,7 +191,7 @@ def gcs_factory() -> Iterator[Callable[..., Gcs]]:
 
 def fly_to_altitude(gcs: Gcs, tkoff_alt: float = 30.0) -> None:
     """Wait for a position, take off in TAKEOFF mode and wait until at TKOFF_ALT."""
-    gcs.wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat != 0, timeout=10)
+    gcs.wait_msg("GLOBAL_POSITION_INT", lambda m: abs(m.lat) > 1e7, timeout=10)
     gcs.conn.mav.param_set_send(gcs.target, 1, b"TKOFF_ALT", tkoff_alt,
                                 mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
     gcs.wait_msg("PARAM_VALUE", lambda m: m.param_id == "TKOFF_ALT")

@@ -21,7 +21,7 @@ def cmd(ap: Autopilot, c: int, *p: float, is_int: bool = False, frame: int = REL
 
 def flying(mode: Mode = Mode.GUIDED, params: dict | None = None, **kw) -> Autopilot:
     """A vehicle at TKOFF_ALT (30 m), then switched to ``mode``."""
-    ap = Autopilot(1, settle_s=5.0, params={"TKOFF_ALT": 30.0, **(params or {})}, **kw)
+    ap = Autopilot(1, settle_s=5.0, arm_delay_s=5.0, params={"TKOFF_ALT": 30.0, **(params or {})}, **kw)
     ap.advance_to(10.5)
     assert ap.set_mode(Mode.TAKEOFF, ap.now) == ACC
     assert cmd(ap, 400, 1) == ACC
@@ -37,16 +37,25 @@ def course(ap: Autopilot) -> float:
 
 
 def test_startup_position_and_arming() -> None:
-    ap = Autopilot(1)  # defaults: settle 20 s, arming 25 s after boot
-    ap.advance_to(10.0)
+    # The defaults are ArduPlane SITL 4.7's start-up (bench/arduplane_compare.py): position and
+    # 3D fix at 9.5 s, HOME_POSITION at 10.5 s, arming accepted from 23.1 s.
+    ap = Autopilot(1)
+    ap.advance_to(8.9)
     tm = ap.telemetry()
-    assert (tm.lat, tm.lon, tm.position_valid) == (0.0, 0.0, False)
-    assert tm.fix_type == 3  # the GPS has a fix; the estimator has not its origin yet
+    assert (tm.lat, tm.lon, tm.position_valid, tm.fix_type) == (0.0, 0.0, False, 1)
     assert ap.set_mode(Mode.GUIDED, ap.now) == FAIL
-    ap.advance_to(21.0)
-    assert ap.telemetry().position_valid and ap.telemetry().lat != 0.0
-    assert cmd(ap, 400, 1) == FAIL  # pre-arm not yet passed
-    ap.advance_to(25.5)
+    ap.advance_to(9.2)  # the estimator without its origin: metres from (0, 0)
+    tm = ap.telemetry()
+    assert not tm.position_valid and 0.0 < abs(tm.lat) < 1e-3 and abs(tm.lon) < 1e-3
+    ap.advance_to(9.6)
+    tm = ap.telemetry()
+    assert tm.position_valid and tm.fix_type == 3 and tm.lat == pytest.approx(43.5632, abs=1e-4)
+    assert not tm.home_set
+    ap.advance_to(10.6)
+    assert ap.telemetry().home_set
+    ap.advance_to(22.9)
+    assert cmd(ap, 400, 1) == FAIL  # pre-arm not yet passed ("Gyros inconsistent")
+    ap.advance_to(23.2)
     assert cmd(ap, 400, 1) == ACC
     assert ap.telemetry().armed
     assert cmd(ap, 400, 7) == UNS
@@ -111,19 +120,39 @@ def test_reposition_from_loiter_needs_change_mode_flag() -> None:
     ap.advance_to(ap.now + 120.0)
     st_ = ap.model.state
     d = math.hypot(st_.north - 600.0, st_.east)
-    assert d == pytest.approx(80.0, abs=8.0)  # circling the point at p3 = 80 m
+    # Circling the point at p3 = 80 m, outside it as ArduPlane's L1 loiter with the 0.715 turn
+    # efficiency flies (60 asked at 22 m/s: 75 m on ArduPlane SITL, 75 m on the stub).
+    assert d == pytest.approx(92.0, abs=5.0)
     assert ap.telemetry().alt_rel == pytest.approx(40.0, abs=2.0)
 
 
+def test_gcs_failsafe_fires_on_the_ground_without_a_gcs() -> None:
+    # ArduPlane SITL: FS_GCS_ENABL = 1 and no heartbeat yet -> "GCS Failsafe On: RTL" 5 s after
+    # "ArduPilot Ready" (1.7 s), still RTL once the heartbeats arrive.
+    ap = Autopilot(1, params={"FS_GCS_ENABL": 1})
+    ap.advance_to(6.6)
+    assert ap.mode == Mode.MANUAL and not ap.failsafe
+    ap.advance_to(6.8)
+    assert ap.failsafe and ap.mode == Mode.RTL
+    ap.gcs_heartbeat(255, ap.now)
+    ap.advance_to(8.0)
+    assert not ap.failsafe and ap.mode == Mode.RTL
+
+
 def test_gcs_failsafe_only_gcs_sysid_counts() -> None:
-    ap = flying(params={"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1})
-    t = ap.now
-    ap.advance_to(t + 20.0)  # never seen the GCS: no failsafe
-    assert ap.mode == Mode.GUIDED and not ap.failsafe
-    for k in range(20):  # a companion heartbeating with its own sysid does not count
-        ap.gcs_heartbeat(1, ap.now)
-        ap.gcs_heartbeat(255, ap.now) if k == 0 else None
+    ap = flying()
+    ap.gcs_heartbeat(255, ap.now)
+    assert ap.set_param("FS_GCS_ENABL", 1) and ap.set_param("FS_LONG_ACTN", 1)
+    for _ in range(20):  # the GCS heartbeating at 1 Hz: no failsafe
+        ap.gcs_heartbeat(255, ap.now)
         ap.advance_to(ap.now + 1.0)
+    assert ap.mode == Mode.GUIDED and not ap.failsafe
+    t_last = ap.now
+    for _ in range(20):  # a companion heartbeating with its own sysid does not count
+        ap.gcs_heartbeat(1, ap.now)
+        ap.advance_to(ap.now + 1.0)
+        if not ap.failsafe:
+            assert ap.now - t_last <= 5.0 + 1.0
     assert ap.failsafe and ap.mode == Mode.RTL
     ap.gcs_heartbeat(255, ap.now)
     assert not ap.failsafe and ap.mode == Mode.RTL  # cleared, mode not restored

@@ -55,7 +55,7 @@ def test_garbage_bad_crc_truncated_unknown(swarm_factory, gcs_factory) -> None:
 def test_nan_and_out_of_range_params_refused(swarm_factory, gcs_factory) -> None:
     h = swarm_factory(1)
     g = gcs_factory(h.swarm.base_port)
-    g.wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat != 0, timeout=10)
+    g.wait_msg("GLOBAL_POSITION_INT", lambda m: abs(m.lat) > 1e7, timeout=10)
     assert g.set_mode(15) == 0
     nan = math.nan
     assert g.command(43000, 0, nan) == M.MAV_RESULT_FAILED

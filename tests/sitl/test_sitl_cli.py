@@ -25,7 +25,7 @@ def test_vehicles_process_serves_and_writes_truth(tmp_path) -> None:
         assert "2 vehicles" in p.stdout.readline()
         gs = [Gcs(base), Gcs(base + 10)]
         assert [g.target for g in gs] == [1, 2]
-        gs[0].wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat != 0, timeout=10)
+        gs[0].wait_msg("GLOBAL_POSITION_INT", lambda m: abs(m.lat) > 1e7, timeout=10)
         for g in gs:
             g.close()
     finally:

@@ -35,7 +35,7 @@ def test_link_cut_silences_and_triggers_failsafe(swarm_factory, gcs_factory) -> 
     faults = FaultPlan()
     h = swarm_factory(1, faults=faults, params={"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1})
     g = gcs_factory(h.swarm.base_port)
-    g.wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat != 0, timeout=10)
+    g.wait_msg("GLOBAL_POSITION_INT", lambda m: abs(m.lat) > 1e7, timeout=10)
     assert g.set_mode(12) == 0  # LOITER on the ground is fine for the failsafe logic
     now = h.call(lambda: h.swarm.now)
     h.call(lambda: faults.cut_link(1, now))
@@ -73,7 +73,7 @@ def test_gps_glitch_moves_estimate_not_truth(swarm_factory, gcs_factory) -> None
     h = swarm_factory(1, faults=faults)
     g = gcs_factory(h.swarm.base_port)
     g.rate(33, 10)
-    p0 = g.wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat != 0, timeout=10)
+    p0 = g.wait_msg("GLOBAL_POSITION_INT", lambda m: abs(m.lat) > 1e7, timeout=10)
     now = h.call(lambda: h.swarm.now)
     h.call(lambda: faults.gps_glitch(1, now, 100.0, 0.0, duration=5.0))
     p1 = g.wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat - p0.lat > 5000, timeout=5)

@@ -36,7 +36,7 @@ def test_startup_streams_params_mission_timesync(swarm_factory, gcs_factory) -> 
     g = gcs_factory(h.swarm.base_port)
     gpi = g.wait_msg("GLOBAL_POSITION_INT")
     assert gpi.lat == 0 and gpi.lon == 0  # estimator not settled yet
-    g.wait_msg("GLOBAL_POSITION_INT", lambda m: m.lat != 0, timeout=30 / SPEEDUP + 5)
+    g.wait_msg("GLOBAL_POSITION_INT", lambda m: abs(m.lat) > 1e7, timeout=30 / SPEEDUP + 5)
     st = g.wait_msg("SYSTEM_TIME")
     assert abs(st.time_unix_usec / 1e6 - time.time()) < 600  # a plausible UNIX time
     for t in ("SYS_STATUS", "GPS_RAW_INT", "ATTITUDE", "VFR_HUD"):
@@ -46,7 +46,9 @@ def test_startup_streams_params_mission_timesync(swarm_factory, gcs_factory) -> 
     av = g.wait_msg("AUTOPILOT_VERSION")
     assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    assert g.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == 0
+    # HOME_POSITION comes a second after the position (1.0 s on ArduPlane SITL): FAILED until then.
+    wait_until(lambda: g.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION) == 0,
+               5, "home set")
     assert g.wait_msg("HOME_POSITION").latitude == pytest.approx(gpi_lat(g), abs=10)
     assert g.command(M.MAV_CMD_REQUEST_MESSAGE, 9999) == M.MAV_RESULT_DENIED
     # Parameters: list, read, set.

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sitl.model import FixedWingModel, G, turn_radius, wind_components
+from sitl.model import FixedWingModel, G, ModelParams, turn_radius, wind_components
 
 
 def airborne(**kw) -> FixedWingModel:
@@ -18,9 +18,13 @@ def airborne(**kw) -> FixedWingModel:
     return m
 
 
-@pytest.mark.parametrize(("v", "bank_deg"), [(15.0, 20.0), (20.0, 30.0), (28.0, 40.0)])
-def test_turn_radius_matches_coordinated_turn(v: float, bank_deg: float) -> None:
-    m = airborne()
+@pytest.mark.parametrize(("v", "bank_deg", "eff"), [(15.0, 20.0, 1.0), (20.0, 30.0, 1.0),
+                                                   (28.0, 40.0, 1.0), (15.0, 25.0, None)])
+def test_turn_radius_matches_turn_efficiency(v: float, bank_deg: float, eff: float | None) -> None:
+    """eff 1: a coordinated turn; None: the default, ArduPlane SITL's 0.715 (25 deg at 15 m/s:
+    12.5 deg/s, a 69-70 m radius)."""
+    m = airborne() if eff is None else airborne(params=ModelParams(turn_efficiency=eff))
+    eff = m.params.turn_efficiency
     m.state.airspeed = m.cmd.airspeed = v
     m.cmd.bank = math.radians(bank_deg)
     for _ in range(500):  # roll in
@@ -34,23 +38,77 @@ def test_turn_radius_matches_coordinated_turn(v: float, bank_deg: float) -> None
     A = np.c_[p, np.ones(len(p))]
     a, b, c = np.linalg.lstsq(A, -(p**2).sum(1), rcond=None)[0]
     r = math.sqrt(a * a / 4 + b * b / 4 - c)
-    expected = v**2 / (G * math.tan(math.radians(bank_deg)))
+    expected = v**2 / (eff * G * math.tan(math.radians(bank_deg)))
     assert r == pytest.approx(expected, rel=0.01)
-    assert turn_radius(v, math.radians(bank_deg)) == pytest.approx(expected)
+    assert turn_radius(v, math.radians(bank_deg), eff) == pytest.approx(expected)
+    if bank_deg == 25.0:
+        assert r == pytest.approx(69.5, abs=1.5)
 
 
 def test_bank_limits_and_rate() -> None:
-    m = airborne()
+    m = airborne(params=ModelParams(roll_omega=0.0, roll_delay=0.0))  # the legacy slew
     m.cmd.bank = math.radians(80.0)
     m.step(0.1)
-    assert math.degrees(m.state.bank) == pytest.approx(6.0, abs=0.01)  # 60 deg/s roll rate
+    assert math.degrees(m.state.bank) == pytest.approx(9.0, abs=0.01)  # 90 deg/s roll rate
     for _ in range(100):
         m.step(0.1)
     assert math.degrees(m.state.bank) == pytest.approx(45.0)  # ROLL_LIMIT_DEG default
 
 
-def test_airspeed_first_order_and_limits() -> None:
+def test_roll_step_as_arduplane() -> None:
+    """ArduPlane SITL, forced roll 0 -> 25 deg: 0.1 s dead, 63 % at 0.40 s, 90 % at 0.50 s,
+    a 21 % overshoot at 0.7 s, settled to +-2 deg by 1.5 s."""
     m = airborne()
+    m.cmd.bank = math.radians(25.0)
+    t, trace = 0.0, []
+    while t < 3.0:
+        m.step(0.02)
+        t += 0.02
+        trace.append((t, math.degrees(m.state.bank)))
+    assert max(b for tt, b in trace if tt <= 0.1) < 0.5
+    t63 = next(tt for tt, b in trace if b >= 0.632 * 25.0)
+    t90 = next(tt for tt, b in trace if b >= 0.9 * 25.0)
+    peak_t, peak = max(trace, key=lambda x: x[1])
+    assert 0.33 <= t63 <= 0.45 and 0.43 <= t90 <= 0.56
+    assert 28.5 <= peak <= 31.0 and 0.55 <= peak_t <= 0.8
+    assert all(abs(b - 25.0) < 2.0 for tt, b in trace if tt >= 1.5)
+
+
+def test_airspeed_as_tecs() -> None:
+    """ArduPlane SITL (default TECS), GUIDED_CHANGE_SPEED in level flight: 15 -> 18 reaches 63 %
+    in 1.4 s, 90 % in 2.1 s, 0.54 above; 18 -> 13: 63 % in 6.2 s, 90 % in 10.3 s."""
+    m = airborne()
+    m.state.airspeed = m.cmd.airspeed = 15.0
+    for v0, v1, t63_range, t90_range, over_max in ((15.0, 18.0, (1.1, 1.7), (1.7, 2.6), 0.8),
+                                                   (18.0, 13.0, (5.0, 7.0), (8.5, 11.0), 0.5)):
+        m.cmd.airspeed = v1
+        t, trace = 0.0, []
+        while t < 20.0:
+            m.step(0.02)
+            t += 0.02
+            trace.append((t, (m.state.airspeed - v0) / (v1 - v0)))
+        t63 = next(tt for tt, f in trace if f >= 0.632)
+        t90 = next(tt for tt, f in trace if f >= 0.9)
+        over = (max(f for _, f in trace) - 1.0) * abs(v1 - v0)
+        assert t63_range[0] <= t63 <= t63_range[1] and t90_range[0] <= t90 <= t90_range[1]
+        assert 0.0 < over <= over_max
+        assert m.state.airspeed == pytest.approx(v1, abs=0.05)
+
+
+def test_speed_steps_cost_height() -> None:
+    """Energy exchange: ArduPlane's altitude moved 3-4 m in those steps; without an altitude
+    loop the model's drop is V·dV/g (about (18² - 15²)/2g = 5 m for 15 -> 18)."""
+    m = airborne()
+    m.state.airspeed = m.cmd.airspeed = 15.0
+    h0 = m.state.alt
+    m.cmd.airspeed = 18.0
+    for _ in range(1000):
+        m.step(0.02)
+    assert h0 - m.state.alt == pytest.approx((18.0**2 - 15.0**2) / (2 * G), rel=0.1)
+
+
+def test_airspeed_first_order_and_limits() -> None:
+    m = airborne(params=ModelParams(airspeed_omega=0.0))  # the legacy first-order lag
     m.state.airspeed = 22.0
     m.cmd.airspeed = 28.0
     for _ in range(500):  # 10 s
@@ -71,11 +129,11 @@ def test_climb_and_sink_limits() -> None:
     m.cmd.climb_rate = 50.0
     for _ in range(500):
         m.step(0.02)
-    assert m.state.vz_up == pytest.approx(4.0, abs=0.01)
+    assert m.state.vz_up == pytest.approx(5.0, abs=0.01)  # ArduPlane's TECS_CLMB_MAX default
     m.cmd.climb_rate = -50.0
     for _ in range(500):
         m.step(0.02)
-    assert m.state.vz_up == pytest.approx(-4.0, abs=0.01)
+    assert m.state.vz_up == pytest.approx(-5.0, abs=0.01)
 
 
 def test_wind_adds_to_ground_speed() -> None:
