@@ -42,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sitl.autopilot import Autopilot  # noqa: E402
+from sitl.autopilot import Autopilot
 
 HOME = (43.5637, 1.4800, 150.0)
 DEFAULT_BINARY = "/work/shared/ardupilot/arduplane"
@@ -398,7 +398,8 @@ def metrics(log: dict) -> dict[str, str]:
     if climb:
         air = [s for s in climb if s["alt"] > 5.0]
         if air:
-            out["take-off: climb rate above 5 m, m/s"] = f"{(air[-1]['alt'] - air[0]['alt']) / max(air[-1]['t'] - air[0]['t'], 1e-6):.2f}"
+            rate = (air[-1]["alt"] - air[0]["alt"]) / max(air[-1]["t"] - air[0]["t"], 1e-6)
+            out["take-off: climb rate above 5 m, m/s"] = f"{rate:.2f}"
         out["take-off: max airspeed, m/s"] = f"{max(s['aspd'] for s in climb):.1f}"
     post = _seg(log, "at_layer", "takeoff_end", 5.0)
     out["after take-off: alt, m"] = f"{np.mean([s['alt'] for s in post]):.1f}"
