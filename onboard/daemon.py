@@ -79,31 +79,50 @@ class DaemonConfig:
 
 
 class AutopilotClock:
-    """The autopilot's UNIX time between its messages: the last stamp, advanced at its rate.
+    """The autopilot's UNIX time between its messages, advanced at its rate.
 
     Peers' states are judged for age against it, so it must run at the autopilot's rate
-    (the SITL's speedup) rather than the wall clock's.
+    (the SITL's speedup) rather than the wall clock's. Its messages reach us late by a varying
+    delay (ArduPlane SITL writes its streams in bursts of its scheduler loop): reading the time
+    off the last message alone made the clock, and with it every peer's age, jitter by tens of
+    milliseconds, half a metre of extrapolated position at 15 m/s. The mapping is that of the
+    least-delayed message of the last ``window`` ones: t = a + rate·wall, a = max(t_i - rate·w_i).
     """
 
-    def __init__(self) -> None:
-        self._samples: deque[tuple[float, float]] = deque(maxlen=100)  # (wall, autopilot t)
+    def __init__(self, window: int = 300) -> None:
+        self._samples: deque[tuple[float, float]] = deque(maxlen=window)  # (wall, autopilot t)
+        self._a: float | None = None
+        self._rate = 1.0
 
     def observe(self, wall: float, t: float) -> None:
-        self._samples.append((wall, t))
+        s = self._samples
+        if s and t < s[-1][1] - 1.0:  # the autopilot's clock went back: start again
+            s.clear()
+        s.append((wall, t))
+        (w0, t0), (w1, t1) = s[0], s[-1]
+        rate = (t1 - t0) / (w1 - w0) if w1 - w0 > 0.2 and t1 > t0 else 1.0
+        if len(s) >= 10:
+            # The rate too from the least-delayed message of each half of the window: the
+            # first and last messages' own delays would tilt it by their difference.
+            half = len(s) // 2
+            items = list(s)
+            wa, ta = max(items[:half], key=lambda x: x[1] - rate * x[0])
+            wb, tb = max(items[half:], key=lambda x: x[1] - rate * x[0])
+            if wb - wa > 0.2 and tb > ta:
+                rate = (tb - ta) / (wb - wa)
+        self._rate = rate
+        self._a = max(ti - rate * wi for wi, ti in s)
 
     def rate(self) -> float:
-        if len(self._samples) < 2:
-            return 1.0
-        (w0, t0), (w1, t1) = self._samples[0], self._samples[-1]
-        return (t1 - t0) / (w1 - w0) if w1 - w0 > 0.2 and t1 > t0 else 1.0
+        return self._rate
 
     def now(self, wall: float | None = None) -> float:
-        if not self._samples:
+        if not self._samples or self._a is None:
             return time.time()
         wall = time.monotonic() if wall is None else wall
         w1, t1 = self._samples[-1]
         # Extrapolate at most a second of wall time: past that the telemetry is lost anyway.
-        return t1 + min(max(wall - w1, 0.0), 1.0) * self.rate()
+        return self._a + self._rate * min(wall, w1 + 1.0)
 
 
 @dataclass

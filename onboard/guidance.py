@@ -184,7 +184,7 @@ class MissionArea:
 
 
 def mission_area(mission: Mission) -> MissionArea:
-    """The area of ``mission``: the waiting disc (X_c, R0), WP0, the legs X_d -> WP1 -> ... ->
+    """The area of ``mission``: the waiting disc (X_c, R0), WP0's loiter disc, the legs X_d -> WP1 -> ... ->
     WPn, and a disc of R0 about every waypoint (the team circles the last at the end; a lone
     survivor under safety.lone = "hold" circles the one it was flying to).
 
@@ -195,7 +195,9 @@ def mission_area(mission: Mission) -> MissionArea:
     wps = [p.as_tuple() for p in mission.route.waypoints]
     xd = departure_point(w.center.as_tuple(), w.R0, w.direction, wps[0])
     r0 = mission.formation_radius(mission.team.n)
-    discs = [(w.center.east, w.center.north, w.R0 + r0), (w.wp0.east, w.wp0.north, r0)]
+    # WP0 with the circle of R0 the autopilot loiters there: the take-off ends on it, and an
+    # aircraft whose daemon died goes back to it (the guided point of docs/design.md).
+    discs = [(w.center.east, w.center.north, w.R0 + r0), (w.wp0.east, w.wp0.north, w.R0 + r0)]
     discs += [(e, n, w.R0 + r0) for e, n in wps]
     legs = [(float(xd[0]), float(xd[1]), *wps[0])] + [(*a, *b) for a, b in pairwise(wps)]
     return MissionArea(np.array(discs, dtype=float), np.array(legs, dtype=float).reshape(-1, 4), r0)

@@ -105,3 +105,20 @@ def test_autopilot_clock_follows_a_faster_autopilot() -> None:
     assert c.rate() == pytest.approx(8.0)
     assert c.now(wall=100.0 + 29 * 0.0125 + 0.05) == pytest.approx(UNIX0 + 2.9 + 0.4)
     assert c.now(wall=200.0) == pytest.approx(UNIX0 + 2.9 + 8.0)  # extrapolation capped at 1 s of wall
+
+
+def test_autopilot_clock_reads_the_least_delayed_message() -> None:
+    """Messages late by 0-80 ms at random: the clock stays within 10 ms of the autopilot's
+    (read off each last message, it was up to 80 ms off)."""
+    import random
+
+    rng = random.Random(1)
+    c = AutopilotClock()
+    worst = 0.0
+    for i in range(300):
+        t = 1_700_000_000.0 + 0.1 * i  # the autopilot's stamp
+        wall = 50.0 + 0.1 * i + rng.uniform(0.0, 0.08)  # when it reached us
+        c.observe(wall, t)
+        if i > 20:
+            worst = max(worst, abs(c.now(wall) - (t + (wall - 50.0 - 0.1 * i))))
+    assert worst <= 0.010
