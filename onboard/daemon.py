@@ -120,7 +120,7 @@ class AutopilotClock:
         if not self._samples or self._a is None:
             return time.time()
         wall = time.monotonic() if wall is None else wall
-        w1, t1 = self._samples[-1]
+        w1 = self._samples[-1][0]
         # Extrapolate at most a second of wall time: past that the telemetry is lost anyway.
         return self._a + self._rate * min(wall, w1 + 1.0)
 

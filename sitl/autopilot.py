@@ -242,6 +242,7 @@ class Autopilot:
         settle_s: float = 9.5,
         arm_delay_s: float = 13.6,
         params: dict[str, float] | None = None,
+        model: ModelParams | None = None,
     ) -> None:
         self.sysid = sysid
         self.boot_time = boot_time
@@ -257,7 +258,7 @@ class Autopilot:
         rng = np.random.default_rng(sysid if seed is None else seed)
         self.model = FixedWingModel(
             home_lat=home[0], home_lon=home[1], home_alt=home[2],
-            params=ModelParams(), wind_north=wind_ne[0], wind_east=wind_ne[1],
+            params=model or ModelParams(), wind_north=wind_ne[0], wind_east=wind_ne[1],
             gps_sigma=gps_sigma, rng=rng,
         )
         st = self.model.state

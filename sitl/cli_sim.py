@@ -35,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--join", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T",
                    help="the vehicle boots at T instead of 0")
     p.add_argument("--no-auto-go", action="store_true", help="do not give the operator's go")
+    p.add_argument("--airframe", choices=("arduplane", "ideal"), default="arduplane",
+                   help="the stub fitted to ArduPlane SITL (default) or the ideal coordinated airframe")
     p.add_argument("--max-time", type=_wrap(_nonneg), default=1500.0, metavar="S", help="simulated limit")
     p.add_argument("--out", required=True, metavar="DIR", help="where report.json and truth.csv go")
 
@@ -56,7 +58,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = SimConfig(
         n=n, seed=args.seed, latency_ms=args.latency, jitter_ms=args.jitter, loss=args.loss,
         gps_noise=args.gps_noise, wind=args.wind, kills=tuple(args.kill), joins=tuple(args.join),
-        auto_go=not args.no_auto_go, max_time=args.max_time,
+        auto_go=not args.no_auto_go, max_time=args.max_time, airframe=args.airframe,
     )
     t0 = time.perf_counter()
     sim = Simulation(mission, cfg)

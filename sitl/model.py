@@ -75,6 +75,14 @@ class ModelParams:
     roll_delay: float = 0.1  # s
 
 
+def ideal_params() -> ModelParams:
+    """The ideal airframe the stub was before it was fitted to ArduPlane: a coordinated turn,
+    the bank slewing straight to its command, a first-order airspeed with no height traded.
+    For tests of the laws themselves (the wind handling), apart from ArduPlane's limits."""
+    return ModelParams(turn_efficiency=1.0, roll_omega=0.0, roll_delay=0.0, airspeed_omega=0.0,
+                       energy_exchange=0.0)
+
+
 @dataclass(slots=True)
 class ModelState:
     """True state of the aircraft."""

@@ -17,7 +17,7 @@ from onboard.core import AgentCore, AttitudeTarget, OwnState, Tick
 from onboard.mission import Mission, Team
 from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from sitl.autopilot import Autopilot
-from sitl.model import wind_components
+from sitl.model import ideal_params, wind_components
 from sitl.report import FlightRecord
 
 TICK = 0.1  # s, the daemon's 10 Hz loop
@@ -39,6 +39,7 @@ class SimConfig:
     max_time: float = 1500.0
     tail_s: float = 10.0  # flown after the route is complete
     hold_s: float = 120.0  # flown with every live agent alone and holding (safety.lone = "hold")
+    airframe: str = "arduplane"  # the stub fitted to ArduPlane SITL, or "ideal" (sitl.model.ideal_params)
 
 
 @dataclass(eq=False)
@@ -119,6 +120,7 @@ class Simulation:
                     "ROLL_LIMIT_DEG": m.envelope.max_bank_deg, "TKOFF_ALT": m.altitude_of(sysid),
                     "AIRSPEED_CRUISE": m.V0,
                 },
+                model=ideal_params() if cfg.airframe == "ideal" else None,
             )
             self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot, box))
         self._by_sysid = {a.sysid: a for a in self.agents}

@@ -116,7 +116,7 @@ def test_the_mission_area_of_the_paper(mission):
     d = a.distance(pts)
     np.testing.assert_allclose(d[:5], [0.0, 40.0, 0.0, 30.0 - r0, 25.0], atol=1e-9)
     assert d[5] > 19000.0
-    assert turn_radius(22.0, mission.envelope.max_lateral_accel) == pytest.approx(70.485, abs=1e-3)
+    assert turn_radius(22.0, mission.envelope.max_lateral_accel) == pytest.approx(22.0**2 / 9.80665, abs=1e-3)  # 45 deg
 
 
 def test_head_on_both_turn_right():

@@ -105,7 +105,7 @@ def test_paper_toml_reproduces_section_iv():
     assert math.dist(m.route.waypoints[0].as_tuple(), c.as_tuple()) > m.waiting.R0
     assert m.envelope.airspeed_min <= v0 <= m.envelope.airspeed_max
     assert m.gains.K_r == pytest.approx(0.01 * v0)
-    assert m.gains.K_rdot == 1.0
+    assert m.gains.K_rdot == 0.5  # the paper flew 1.0; 0.5 on ArduPlane (docs/design.md)
     assert m.gains.K_theta == m.gains.K_thetad
 
 
