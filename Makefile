@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint bench clean
+.PHONY: test check test-arduplane demo lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -15,6 +15,15 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The edit-test loop: ruff and the pure tiers (no process, no socket), well under a minute.
+check: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not integration and not arduplane" tests/core tests/protocol
+
+# The mission on real ArduPlane SITL (VLSWARM_ARDUPLANE names the binary; .ci/run sets it).
+test-arduplane: $(STAMP)
+	$(BIN)/python -m pytest -q tests/arduplane
 
 demo: $(STAMP)
 	$(BIN)/vl-sitl demo --out runs/demo

@@ -95,7 +95,7 @@ def test_mission_keys_of_safety():
     with pytest.raises(MissionError, match=r"altitudes.step = 5: below safety.vertical_margin = 10.*"
                                            r"transitions.synchronise = false"):
         loads(flat)
-    assert not loads(flat + "\n[transitions]\nsynchronise = false\n").transitions.synchronise
+    assert not loads(flat.replace("[transitions]\n", "[transitions]\nsynchronise = false\n")).transitions.synchronise
     # One aircraft has no one to collide with: one layer is fine.
     assert loads(flat.replace("sysids = [1, 2, 3]", "sysids = [1]")).team.n == 1
 

@@ -105,7 +105,7 @@ def test_one_layer_keeps_the_horizontal_separation(mission):
     text = PAPER.read_text().replace("step = 20.0", "step = 0.0")
     with pytest.raises(ValueError, match=r"altitudes\.step = 0: below safety\.vertical_margin = 10"):
         loads(text)
-    m = loads(text + "\n[transitions]\nsynchronise = false\n")
+    m = loads(text.replace("[transitions]\n", "[transitions]\nsynchronise = false\n"))
     rep = simulate(m, SimConfig(n=3, seed=0)).report()
     assert rep["completed"]
     assert rep["min_separation_horizontal_m"] >= m.safety.min_separation  # measured 25.1 m
