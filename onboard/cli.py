@@ -1,7 +1,10 @@
 """``vl-onboard``: the companion daemon beside one autopilot.
 
 Everything the operator can get wrong (mission file, URL, key, Zenoh config, sysid) is
-checked before a byte goes to the autopilot, and refused with one line naming the problem.
+checked before a byte goes to the autopilot, and refused with one line naming the problem
+(exit status 2). The daemon opens Zenoh only once it has heard its autopilot, so a Zenoh config
+file is tried here first (:func:`protocol.zconfig.preflight`: a session opened and closed):
+a bad endpoint or a taken port must not surface after HEARTBEATs and PARAM_SETs went out.
 """
 
 from __future__ import annotations
@@ -15,10 +18,10 @@ from pathlib import Path
 
 from onboard.mavlink_link import LinkConfig, MavlinkUrlError, check_url
 from onboard.mission import MissionError, load
-from protocol.cliargs import OneLineParser, sysid
+from protocol.cliargs import OneLineParser, positive, sysid
 from protocol.errors import LinkError, ProtocolError, SwarmKeyError
 from protocol.keys import resolve_key
-from protocol.zconfig import ZenohSettings
+from protocol.zconfig import ZenohSettings, preflight
 
 
 def _url(text: str) -> str:
@@ -41,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", default=None, metavar="D", help="tick log, events, MAVLink tlog and summary")
     p.add_argument("--gcs-sysid", type=sysid, default=255,
                    help="source sysid of our MAVLink (the autopilot's MAV_GCS_SYSID, for its GCS failsafe)")
-    p.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
+    p.add_argument("--connect-timeout", type=positive, default=60.0, metavar="S",
                    help="give up if the autopilot is not heard within S seconds")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -72,6 +75,11 @@ def main(args: argparse.Namespace) -> int:
             print(f"{prog}: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
             return 2
         zenoh = ZenohSettings(config_file=args.zenoh_config)
+        try:
+            preflight(zenoh)
+        except LinkError as e:
+            print(f"{prog}: --zenoh-config {args.zenoh_config}: {e}", file=sys.stderr)
+            return 2
     log_dir = Path(args.log_dir) if args.log_dir else None
     tlog = None
     if log_dir is not None:

@@ -9,6 +9,7 @@ telemetry streams, heartbeats, and writes the tlog. What the messages mean is
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 import time
@@ -72,6 +73,20 @@ def check_url(url: str) -> str:
     return u
 
 
+def _refusal(cmd: MavCommand) -> str | None:
+    """Why ``cmd`` must not leave (its command and the first bad parameter), or None."""
+    for i, x in enumerate(cmd.params):
+        try:
+            v = float(x)
+        except (TypeError, ValueError):
+            return f"MAV_CMD {cmd.command} param {i + 1} not a number"
+        if not math.isfinite(v):
+            return f"MAV_CMD {cmd.command} param {i + 1} {v}"
+        if cmd.is_int and i in (4, 5) and not abs(v) <= 214.7483647:  # int32 degrees * 1e7
+            return f"MAV_CMD {cmd.command} param {i + 1} out of range"
+    return None
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     url: str
@@ -89,6 +104,7 @@ class MavlinkLink:
         self.conn: Any | None = None
         self.sent = 0
         self.send_errors = 0
+        self.refused: dict[str, int] = {}  # commands never sent, by reason ("MAV_CMD 43000 param 1 nan")
 
     def connect(self, deadline: float) -> None:
         """Open the connection, retrying a refused TCP connect until ``deadline`` (monotonic)."""
@@ -130,9 +146,21 @@ class MavlinkLink:
             return False
 
     def send_command(self, target: int, cmd: MavCommand) -> bool:
-        """Put one core command on the link (COMMAND_INT with its frame, or COMMAND_LONG)."""
+        """Put one core command on the link (COMMAND_INT with its frame, or COMMAND_LONG).
+
+        A command with a parameter that is not a finite number, or whose COMMAND_INT x/y do not
+        fit in int32, is refused (False), counted in :attr:`refused` and logged once per reason:
+        an autopilot may take a NaN speed or heading literally.
+        """
         assert self.conn is not None
         p = cmd.params
+        reason = _refusal(cmd)
+        if reason is not None:
+            n = self.refused.get(reason, 0)
+            self.refused[reason] = n + 1
+            if n == 0:
+                log.error("not sending %s; counted, further ones not logged", reason)
+            return False
         if cmd.is_int:
             # COMMAND_INT carries x/y as degrees * 1e7 and z as a float.
             return self._guard(
@@ -153,8 +181,17 @@ class MavlinkLink:
         )
 
     def set_param(self, target: int, name: str, value: float) -> bool:
-        """PARAM_SET (REAL32); the autopilot answers with PARAM_VALUE, which the caller waits for."""
+        """PARAM_SET (REAL32); the autopilot answers with PARAM_VALUE, which the caller waits for.
+
+        A non-finite value is refused (False, counted in :attr:`refused`), like a command's.
+        """
         assert self.conn is not None
+        if not math.isfinite(value):
+            reason = f"PARAM_SET {name} {value}"
+            self.refused[reason] = self.refused.get(reason, 0) + 1
+            if self.refused[reason] == 1:
+                log.error("not sending %s; counted, further ones not logged", reason)
+            return False
         return self._guard(
             self.conn.mav.param_set_send, target, COMP_AUTOPILOT, name.encode(), float(value),
             mavutil.mavlink.MAV_PARAM_TYPE_REAL32,

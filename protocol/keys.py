@@ -8,7 +8,10 @@ of the machine through ``ps`` and /proc):
 2. the environment variable :data:`ENV_VAR` (``VLSWARM_KEY``).
 
 Both hold the key as text, hex or base64 (standard or URL-safe, padding optional); a file
-may also hold the raw 32 bytes. Keys shorter than 16 bytes are refused.
+may also hold the raw 32 bytes. Keys shorter than 16 bytes are refused, and so are keys
+that are plainly not random (:func:`check_key_strength`: one byte repeated, such as the
+all-zero key a template or ``head -c32 /dev/zero`` leaves behind, a short repeated pattern,
+or a handful of distinct byte values): the HMAC would accept them, and anyone could guess them.
 
 ``--insecure`` runs use :func:`insecure_key`: a fixed, public key that authenticates
 nothing. It exists so a demo can run without set-up, and its use is logged at WARNING.
@@ -35,37 +38,58 @@ _INSECURE: Final[bytes] = b"vlswarm-INSECURE-public-demo-key"
 
 log = logging.getLogger("vlswarm.keys")
 
+# 16 random bytes have fewer than 8 distinct values with probability 6e-13 (32 random bytes:
+# 1e-37): below that, the key was typed or patterned, not drawn.
+_MIN_DISTINCT: Final[int] = 8
+_MAX_PERIOD: Final[int] = 8  # a key made of one 1..8-byte pattern repeated
 
-def parse_key(text: str | bytes) -> bytes:
-    """Decode a key given as hex or base64 text; :class:`SwarmKeyError` if neither fits."""
-    if isinstance(text, bytes):
-        try:
-            text = text.decode("ascii")
-        except UnicodeDecodeError as e:
-            raise SwarmKeyError("key text is not ASCII hex/base64") from e
-    s = "".join(text.split())
-    if not s:
-        raise SwarmKeyError("key is empty")
-    key: bytes | None = None
-    # Hex first: every hex string is also valid base64, and hex is what generate_key writes.
-    if len(s) % 2 == 0 and all(c in "0123456789abcdefABCDEF" for c in s):
-        key = bytes.fromhex(s)
-    else:
-        # URL-safe base64 is the standard alphabet with "-_" for "+/".
-        padded = (s + "=" * (-len(s) % 4)).replace("-", "+").replace("_", "/")
-        try:
-            key = base64.b64decode(padded.encode("ascii"), validate=True)
-        except (binascii.Error, ValueError):
-            key = None
-    if key is None:
-        raise SwarmKeyError("key is neither hex nor base64")
+
+def check_key_strength(key: bytes) -> bytes:
+    """Return ``key`` if it can be a random key; :class:`SwarmKeyError` saying why not."""
     if len(key) < MIN_KEY_SIZE:
         raise SwarmKeyError(f"key has {len(key)} bytes, at least {MIN_KEY_SIZE} are required")
+    if len(set(key)) == 1:
+        raise SwarmKeyError(f"weak key: every byte is 0x{key[0]:02x}; use a random key "
+                            "(head -c32 /dev/urandom | xxd -p -c64)")
+    for period in range(2, _MAX_PERIOD + 1):
+        if len(key) >= 2 * period and key == (key[:period] * (len(key) // period + 1))[: len(key)]:
+            raise SwarmKeyError(f"weak key: a {period}-byte pattern repeated; use a random key")
+    if len(set(key)) < _MIN_DISTINCT:
+        raise SwarmKeyError(f"weak key: only {len(set(key))} distinct byte values; use a random key")
     return key
 
 
+def parse_key(text: str | bytes) -> bytes:
+    """Decode a key given as hex or base64 text; :class:`SwarmKeyError` if neither fits or it is weak."""
+    key = _decode_text(text)
+    if key is None:
+        raise SwarmKeyError("key is neither hex nor base64")
+    return check_key_strength(key)
+
+
+def _decode_text(text: str | bytes) -> bytes | None:
+    """The key that hex or base64 ``text`` spells, unchecked; None if it is neither."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("ascii")
+        except UnicodeDecodeError:
+            return None
+    s = "".join(text.split())
+    if not s:
+        return None
+    # Hex first: every hex string is also valid base64, and hex is what generate_key writes.
+    if len(s) % 2 == 0 and all(c in "0123456789abcdefABCDEF" for c in s):
+        return bytes.fromhex(s)
+    # URL-safe base64 is the standard alphabet with "-_" for "+/".
+    padded = (s + "=" * (-len(s) % 4)).replace("-", "+").replace("_", "/")
+    try:
+        return base64.b64decode(padded.encode("ascii"), validate=True) or None
+    except (binascii.Error, ValueError):
+        return None
+
+
 def load_key_file(path: str | os.PathLike[str]) -> bytes:
-    """Read a key file; refuse it unless only its owner can read or write it."""
+    """Read a key file; refuse it unless only its owner can read or write it, or if the key is weak."""
     p = Path(path)
     try:
         # Open first and fstat the open file, so the checked file is the one read (no TOCTOU).
@@ -81,12 +105,16 @@ def load_key_file(path: str | os.PathLike[str]) -> bytes:
             raw = f.read(4096)
     except OSError as e:
         raise SwarmKeyError(f"{p}: {e.strerror or e}") from e
+    key = _decode_text(raw)
+    if key is None:
+        if len(raw) != KEY_SIZE:  # else a raw binary key, as `head -c32 /dev/urandom` makes
+            what = "empty" if not raw.strip() else "neither hex nor base64 nor 32 raw bytes"
+            raise SwarmKeyError(f"{p}: key is {what}")
+        key = raw
     try:
-        return parse_key(raw)
-    except SwarmKeyError:
-        if len(raw) == KEY_SIZE:  # a raw binary key, as `head -c32 /dev/urandom` would make
-            return raw
-        raise
+        return check_key_strength(key)
+    except SwarmKeyError as e:
+        raise SwarmKeyError(f"{p}: {e}") from None
 
 
 def load_key(
@@ -118,9 +146,7 @@ def write_key_file(path: str | os.PathLike[str], key: bytes | None = None) -> by
 
     Refuses to overwrite an existing file (O_EXCL), so a running swarm's key is never lost.
     """
-    key = generate_key() if key is None else key
-    if len(key) < MIN_KEY_SIZE:
-        raise SwarmKeyError(f"key has {len(key)} bytes, at least {MIN_KEY_SIZE} are required")
+    key = generate_key() if key is None else check_key_strength(key)
     try:
         # The mode is given to open(2) so the file is never, even briefly, readable by others.
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)

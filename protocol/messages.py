@@ -39,6 +39,7 @@ opaque here: the phase manager defines its bits.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
@@ -115,9 +116,29 @@ _I16 = (-32768, 32767)
 _I32 = (-(2**31), 2**31 - 1)
 
 
-def _clamp(x: float, lo_hi: tuple[int, int]) -> int:
+def _clamp(x: float, lo_hi: tuple[int, int], nan: int | None = None) -> int:
+    """``x`` rounded into ``lo_hi``; +-inf to the bound; NaN to ``nan``, or ValueError if None.
+
+    ``round(inf)`` raises OverflowError and ``round(nan)`` ValueError: an infinite airspeed from
+    a broken autopilot once crashed a daemon here.
+    """
     lo, hi = lo_hi
+    x = float(x)
+    if math.isnan(x):
+        if nan is None:
+            raise ValueError("not a number")
+        return nan
+    if math.isinf(x):
+        return hi if x > 0 else lo
     return max(lo, min(hi, round(x)))
+
+
+def _field(name: str, x: float, lo_hi: tuple[int, int]) -> int:
+    """A field that has no "unknown" value: NaN is refused (ValueError naming it), inf clamped."""
+    try:
+        return _clamp(x, lo_hi)
+    except ValueError:
+        raise ValueError(f"{name} = {x!r}: not a finite number") from None
 
 
 def _check(cond: bool, what: str) -> None:
@@ -206,7 +227,16 @@ class AgentState:
         command: int = CommandCode.NONE,
         flags: int = 0,
     ) -> AgentState:
-        """Build from degrees, metres, m/s and UNIX seconds (rounded; speeds clamped to int16)."""
+        """Build from degrees, metres, m/s and UNIX seconds (rounded; speeds clamped to int16).
+
+        A non-finite time, latitude, longitude or altitude is refused (ValueError naming it):
+        clamped, it would be a real place; infinite speeds are clamped, NaN ones refused.
+        """
+        if not (math.isfinite(time_s) and 0 <= time_s < 2**64 / 1000):
+            raise ValueError(f"time_s = {time_s!r}: not a UNIX time")
+        for name, v in (("lat", lat), ("lon", lon), ("alt", alt)):
+            if not math.isfinite(v):
+                raise ValueError(f"{name} = {v!r}: not a finite number")
         return cls(
             sysid=sysid,
             seq=seq,
@@ -214,9 +244,9 @@ class AgentState:
             lat_e7=_clamp(lat * 1e7, _I32),
             lon_e7=_clamp(lon * 1e7, _I32),
             alt_mm=_clamp(alt * 1000, _I32),
-            vn_cms=_clamp(vn * 100, _I16),
-            ve_cms=_clamp(ve * 100, _I16),
-            vd_cms=_clamp(vd * 100, _I16),
+            vn_cms=_field("vn", vn * 100, _I16),
+            ve_cms=_field("ve", ve * 100, _I16),
+            vd_cms=_field("vd", vd * 100, _I16),
             phase=phase,
             epoch=epoch,
             command=command,
@@ -394,20 +424,27 @@ class Status:
         airspeed: float, slot_distance: float | None, peers: int, telemetry_age: float | None,
         rejected: dict[str, int], nacks: int = 0,
     ) -> Status:
-        """Build from SI values, clamping each to its field (None: unknown)."""
+        """Build from SI values, clamping each to its field (None: unknown).
+
+        Never raises for a value: NaN is "unknown" where the field has that (slot distance,
+        telemetry age, mode) and 0 elsewhere; +-inf is the field's bound. Health for the
+        operator must get out even when what it reports is broken.
+        """
         from .errors import REASONS
 
         u16 = (0, 0xFFFE)
+        unknown = STATUS_UNKNOWN
+        t_ms = _clamp(time_s * 1000, (0, 2**64 - 1), nan=0)
         return cls(
-            sysid=sysid, seq=seq, time_ms=round(time_s * 1000), phase=phase,
-            mode=MODE_UNKNOWN if mode is None else _clamp(mode, (0, 0xFE)),
+            sysid=sysid, seq=seq, time_ms=t_ms, phase=phase,
+            mode=MODE_UNKNOWN if mode is None else _clamp(mode, (0, 0xFE), nan=MODE_UNKNOWN),
             health=int(health) & 0xFF,
-            airspeed_cms=_clamp(max(0.0, airspeed) * 100, u16),
-            slot_dm=STATUS_UNKNOWN if slot_distance is None else _clamp(slot_distance * 10, u16),
-            peers=_clamp(peers, (0, 255)),
-            telemetry_age_ms=STATUS_UNKNOWN if telemetry_age is None else _clamp(telemetry_age * 1000, u16),
-            rejected=tuple(_clamp(rejected.get(r, 0), (0, 0xFFFF)) for r in REASONS),  # type: ignore[arg-type]
-            nacks=_clamp(nacks, (0, 0xFFFF)),
+            airspeed_cms=_clamp(airspeed * 100, u16, nan=0),
+            slot_dm=unknown if slot_distance is None else _clamp(slot_distance * 10, u16, nan=unknown),
+            peers=_clamp(peers, (0, 255), nan=0),
+            telemetry_age_ms=unknown if telemetry_age is None else _clamp(telemetry_age * 1000, u16, nan=unknown),
+            rejected=tuple(_clamp(rejected.get(r, 0), (0, 0xFFFF), nan=0) for r in REASONS),  # type: ignore[arg-type]
+            nacks=_clamp(nacks, (0, 0xFFFF), nan=0),
         )  # fmt: skip
 
     def encode(self, key: KeyLike) -> bytes:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
@@ -67,6 +68,40 @@ def loopback_settings(
     return ZenohSettings(listen=listen, connect=connect)
 
 
+_RUST_LOCATION = re.compile(r"\s+at\s+[^\s\]]+\.rs:\d+\.?")
+_JSON_ERROR = re.compile(
+    r'^JSON error: Message \{ msg: "(?P<msg>.*)", location: Some\(Location \{ line: (?P<line>\d+), '
+    r"column: (?P<col>\d+) \}\) \}$"
+)
+_PEST_AT = re.compile(r"^\s*-->\s*(?P<line>\d+):(?P<col>\d+)")
+
+
+def zenoh_error_text(e: BaseException | str) -> str:
+    """One line of what Zenoh meant: no Rust source path, no caret drawing.
+
+    Zenoh's errors end in `` at /root/.cargo/.../lib.rs:1486.`` and a JSON5 syntax error is a
+    six-line picture of the offending line; an operator needs the reason and where.
+    """
+    text = str(e).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    where = ""
+    reason = ""
+    for ln in lines:
+        m = _PEST_AT.match(ln)
+        if m:
+            where = f"line {m['line']}, column {m['col']}"
+        elif ln.startswith("="):
+            reason = ln.lstrip("= ").strip()
+    if not reason:  # not the pest picture: the first line that says something
+        reason = next((ln for ln in lines if not set(ln) <= set("|^- ")), text) if lines else text
+    reason = _RUST_LOCATION.sub("", reason).strip()
+    m = _JSON_ERROR.match(reason)
+    if m:
+        reason, where = m["msg"].replace('\\"', '"'), f"line {m['line']}, column {m['col']}"
+    reason = reason.rstrip(".") or type(e).__name__
+    return f"{reason} ({where})" if where else reason
+
+
 def make_config(settings: ZenohSettings) -> zenoh.Config:
     """Build the ``zenoh.Config`` for ``settings``; :class:`LinkError` if it is unusable."""
     import zenoh
@@ -94,7 +129,7 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     except LinkError:
         raise
     except Exception as e:  # zenoh raises ZError for a bad file or value
-        raise LinkError(f"invalid zenoh configuration: {e}") from e
+        raise LinkError(f"invalid zenoh configuration: {zenoh_error_text(e)}") from None
     return conf
 
 
@@ -106,7 +141,22 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as e:
-        raise LinkError(f"cannot open zenoh session: {e}") from e
+        raise LinkError(f"cannot open zenoh session: {zenoh_error_text(e)}") from None
+
+
+def preflight(settings: ZenohSettings) -> None:
+    """Open and close a session with ``settings``: what a daemon checks before its first byte.
+
+    Parsing is not enough: a bad endpoint (``tcp/host:notaport``, an unknown protocol) or a
+    listening port already taken only fails when the session opens. A program that talks to
+    something else first (the autopilot) calls this before, so that a bad Zenoh config is
+    refused before anything was sent. :class:`LinkError` (one line) if it cannot open.
+    """
+    session = open_session(settings)
+    try:
+        session.close()
+    except Exception as e:  # nothing was declared; a failing close changes nothing
+        log.debug("preflight close: %s", e)
 
 
 def loopback_config_text(
