@@ -134,7 +134,7 @@ class Daemon:
         self.mission = cfg.mission
         self.stop = stop or threading.Event()
         self.link = MavlinkLink(cfg.link)
-        self.fusion = TelemetryFusion(cfg.mission.origin, cfg.sysid)
+        self.fusion = TelemetryFusion(cfg.mission.origin, cfg.sysid, envelope=cfg.mission.envelope)
         self.clock = AutopilotClock()
         self.stats = Stats()
         self.core: AgentCore | None = None
@@ -288,6 +288,7 @@ class Daemon:
             log.info("autopilot: %s", msg.text)
         new_position = self.fusion.feed(msg, wall)
         if new_position:
+            self._last_tick_t = -math.inf if self.fusion.take_clock_rebase() is not None else self._last_tick_t
             t = self.fusion.time()
             self.clock.observe(wall, t)
             return t - self._last_tick_t >= TICK_MIN
@@ -466,6 +467,7 @@ class Daemon:
             "phases": self._phases,
             "peers": self.peers.counters() if self.peers is not None else {},
             "rejected": self.peers.rejected() if self.peers is not None else {},
+            "telemetry_rejected": dict(self.fusion.rejected), "commands_refused": dict(self.link.refused),
             "streams": STREAMS,
         }
 

@@ -7,6 +7,7 @@ origin (the local ENU frame every agent shares), or latitude/longitude in degree
 
 from __future__ import annotations
 
+import logging
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
@@ -15,7 +16,26 @@ from typing import Any
 
 import pymap3d
 
+from protocol.errors import KeyspaceError
+from protocol.keyspace import SWARM_RULE, check_swarm
+
 G = 9.80665
+log = logging.getLogger("vlswarm.mission")
+
+# Bounds of a mission that makes physical sense for a small fixed-wing team; a value outside
+# is a typo or a unit error (degrees for radians, km for m, a lat/lon of 0), refused by name.
+MAX_RANGE_M = 50_000.0  # WP0, the waypoints and the circle's centre within this of the origin
+MIN_BASE_ALT = 10.0  # m above the origin: below, the lowest layer is in the trees
+MAX_TOP_ALT = 5_000.0  # m above the origin, the highest layer
+AIRSPEED_RANGE = (5.0, 100.0)  # m/s, envelope.airspeed_min >= 5, airspeed_max <= 100
+BANK_RANGE = (5.0, 75.0)  # deg
+TELEMETRY_TIMEOUT_RANGE = (0.2, 10.0)  # s: beyond 10 s the telemetry failsafe is off in effect
+PEER_TIMEOUT_RANGE = (0.2, 30.0)  # s
+MAX_GAIN = 1e4
+#: Keys that used to exist, and why they are gone: refused with that reason, not ignored.
+REMOVED_KEYS = {
+    "peers.rate_hz": "removed: states are published at every tick, 10 Hz of the autopilot's position",
+}
 
 
 class MissionError(ValueError):
@@ -64,7 +84,12 @@ class Team:
 
 @dataclass(frozen=True, slots=True)
 class Envelope:
-    """What the airframe can do; every command stays inside it."""
+    """What the airframe can do; every command stays inside it.
+
+    ``max_climb``/``max_sink`` (m/s, ArduPlane's TECS_CLMB_MAX/TECS_SINK_MAX) are not commanded
+    (each aircraft holds one layer); onboard/telemetry.py uses them to refuse vertical speeds
+    and altitude jumps the airframe cannot produce.
+    """
 
     airspeed_min: float = 10.0
     airspeed_max: float = 22.0
@@ -208,9 +233,8 @@ class WindSettings:
 
 @dataclass(frozen=True, slots=True)
 class PeerSettings:
-    """The peer link: publication rate and when a silent peer is gone."""
+    """The peer link: when a silent peer is gone (states go out at every tick)."""
 
-    rate_hz: float = 10.0
     timeout: float = 1.0
 
 
@@ -285,11 +309,16 @@ def _build(doc: dict[str, Any]) -> Mission:
     origin = _dataclass(Origin, _table(doc, "origin"), "origin")
     if not (-90 <= origin.lat <= 90 and -180 <= origin.lon <= 180):
         raise MissionError(f"origin = ({origin.lat}, {origin.lon}): latitude/longitude out of range")
+    if abs(origin.lat) > 85:
+        raise MissionError(f"origin.lat = {origin.lat}: the local frame is not flat this close to a pole")
+    _within(origin.alt, "origin.alt", -500.0, 9000.0, "m AMSL")
     team_t = _table(doc, "team")
     _no_unknown(team_t, {"name", "sysids"}, "team")
     name = team_t.get("name", "vlswarm")
-    if not isinstance(name, str) or not name or any(c in name for c in "/*?$# "):
-        raise MissionError(f"team.name = {name!r}: a non-empty name without '/*?$#' or spaces")
+    try:
+        check_swarm(name)  # the key space's one rule: the name is the Zenoh key prefix
+    except KeyspaceError:
+        raise MissionError(f"team.name = {name!r}: use {SWARM_RULE} (it is the Zenoh key prefix)") from None
     sysids = team_t.get("sysids")
     if not isinstance(sysids, list) or not sysids:
         raise MissionError(f"team.sysids = {sysids!r}: a non-empty list of system ids")
@@ -307,23 +336,28 @@ def _build(doc: dict[str, Any]) -> Mission:
             f"envelope.airspeed_max = {envelope.airspeed_max}: must exceed airspeed_min "
             f"= {envelope.airspeed_min}"
         )
-    if not 5.0 <= envelope.max_bank_deg <= 75.0:
+    _within(envelope.airspeed_min, "envelope.airspeed_min", AIRSPEED_RANGE[0], AIRSPEED_RANGE[1], "m/s")
+    _within(envelope.airspeed_max, "envelope.airspeed_max", AIRSPEED_RANGE[0], AIRSPEED_RANGE[1], "m/s")
+    if not BANK_RANGE[0] <= envelope.max_bank_deg <= BANK_RANGE[1]:
         raise MissionError(f"envelope.max_bank_deg = {envelope.max_bank_deg}: outside 5..75")
+    _within(envelope.max_climb, "envelope.max_climb", 0.5, 30.0, "m/s")
+    _within(envelope.max_sink, "envelope.max_sink", 0.5, 30.0, "m/s")
 
     w = dict(_table(doc, "waiting"))
     _no_unknown(w, {f.name for f in fields(Waiting)}, "waiting")
     for req in ("center", "R0", "omega0"):
         if req not in w:
             raise MissionError(f"waiting.{req} is required")
-    center = _point(w["center"], "waiting.center", origin)
+    center = _near(_point(w["center"], "waiting.center", origin), "waiting.center")
     R0 = _number(w["R0"], "waiting.R0")
     if R0 <= 0:
         raise MissionError(f"waiting.R0 = {R0}: the circling radius must be positive")
+    _within(R0, "waiting.R0", 0.0, 5000.0, "m")
     omega0 = _number(w["omega0"], "waiting.omega0")
     if omega0 == 0:
         raise MissionError("waiting.omega0 = 0: the waiting circle needs a circling speed")
     wp0 = (
-        _point(w["wp0"], "waiting.wp0", origin)
+        _near(_point(w["wp0"], "waiting.wp0", origin), "waiting.wp0")
         if "wp0" in w
         else Point(center.east, center.north - R0)
     )
@@ -332,7 +366,7 @@ def _build(doc: dict[str, Any]) -> Mission:
         raise MissionError(f"waiting.M = {M!r}: must be a divisor of N = {team.n} (the team's size)")
     waiting = Waiting(center=center, R0=R0, omega0=omega0, wp0=wp0, M=M)
     V0 = waiting.V0
-    if not envelope.airspeed_min <= V0 <= envelope.airspeed_max:
+    if not envelope.airspeed_min < V0 < envelope.airspeed_max:
         raise MissionError(
             f"waiting.omega0 = {omega0}, waiting.R0 = {R0}: V0 = {V0:.1f} m/s is outside the "
             f"envelope {envelope.airspeed_min}..{envelope.airspeed_max} m/s"
@@ -349,12 +383,14 @@ def _build(doc: dict[str, Any]) -> Mission:
     wps = r.get("waypoints")
     if not isinstance(wps, list) or not wps:
         raise MissionError(f"route.waypoints = {wps!r}: at least one waypoint is required")
-    points = tuple(_point(p, f"route.waypoints[{i}]", origin) for i, p in enumerate(wps))
+    points = tuple(_near(_point(p, f"route.waypoints[{i}]", origin), f"route.waypoints[{i}]")
+                   for i, p in enumerate(wps))
     # Not Route.acceptance_radius: with slots=True that is the slot's descriptor, not 25.0.
     default_acc = Route.__dataclass_fields__["acceptance_radius"].default
     acc = _number(r.get("acceptance_radius", default_acc), "route.acceptance_radius")
     if acc <= 0:
         raise MissionError(f"route.acceptance_radius = {acc}: must be positive")
+    _within(acc, "route.acceptance_radius", 0.0, 2000.0, "m")
     d1 = math.dist(points[0].as_tuple(), center.as_tuple())
     if d1 <= R0:
         raise MissionError(
@@ -364,18 +400,27 @@ def _build(doc: dict[str, Any]) -> Mission:
     route = Route(waypoints=points, acceptance_radius=acc)
 
     altitudes = _dataclass(Altitudes, doc.get("altitudes", {}), "altitudes")
-    if altitudes.base <= 0:
-        raise MissionError(f"altitudes.base = {altitudes.base}: must be above the origin")
+    if altitudes.base < MIN_BASE_ALT:
+        raise MissionError(f"altitudes.base = {altitudes.base}: the lowest layer must be at least "
+                           f"{MIN_BASE_ALT:g} m above the origin")
     if altitudes.step < 0:
         raise MissionError(f"altitudes.step = {altitudes.step}: must not be negative")
+    top = altitudes.base + altitudes.step * (team.n - 1)
+    if top > MAX_TOP_ALT:
+        raise MissionError(f"altitudes.step = {altitudes.step}: the highest layer would be {top:g} m above "
+                           f"the origin (at most {MAX_TOP_ALT:g})")
     formation = _dataclass(Formation, doc.get("formation", {}), "formation")
     if formation.d0 <= 0:
         raise MissionError(f"formation.d0 = {formation.d0}: the formation distance must be positive")
+    _within(formation.d0, "formation.d0", 0.0, 2000.0, "m")
     gains = _dataclass(Gains, doc.get("gains", {}), "gains")
     for g in fields(Gains):
         v = getattr(gains, g.name)
         if isinstance(v, float) and v < 0:
             raise MissionError(f"gains.{g.name} = {v}: gains must not be negative")
+        if isinstance(v, float) and v > MAX_GAIN:
+            raise MissionError(f"gains.{g.name} = {v}: above {MAX_GAIN:g}, not a gain this controller "
+                               "can fly (a unit or exponent typo?)")
     for g in ("K_r", "K_rdot", "K_theta", "K_pattern"):
         if getattr(gains, g) <= 0:
             raise MissionError(f"gains.{g} = {getattr(gains, g)}: must be positive (Theorem 2.2)")
@@ -386,14 +431,40 @@ def _build(doc: dict[str, Any]) -> Mission:
             f"safety.min_separation = {safety.min_separation}: must be below safety.radius = "
             f"{safety.radius}, where anti-collision starts acting"
         )
+    _within(safety.radius, "safety.radius", 0.0, 500.0, "m")
+    _within(safety.gain, "safety.gain", 0.0, MAX_GAIN, "")
+    _check_separation(team, altitudes, formation, safety, waiting)
     transitions = _dataclass(Transitions, doc.get("transitions", {}), "transitions")
     _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions)))
+    _within(transitions.dwell_s, "transitions.dwell_s", 0.0, 600.0, "s")
+    _within(transitions.filter_s, "transitions.filter_s", 0.0, 600.0, "s")
     autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
     _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
-    peers = _dataclass(PeerSettings, doc.get("peers", {}), "peers")
-    _positive(peers, "peers", ("rate_hz", "timeout"))
+    _within(autopilot.telemetry_timeout, "autopilot.telemetry_timeout", *TELEMETRY_TIMEOUT_RANGE, "s")
+    _within(autopilot.tau_speed, "autopilot.tau_speed", 0.1, 60.0, "s")
+    _within(autopilot.tau_course, "autopilot.tau_course", 0.1, 60.0, "s")
+    _within(autopilot.max_commands_per_s, "autopilot.max_commands_per_s", 0.0, 100.0, "")
+    peers_t = _table(doc, "peers")
+    for k in peers_t:
+        if f"peers.{k}" in REMOVED_KEYS:
+            raise MissionError(f"peers.{k} = {peers_t[k]!r}: {REMOVED_KEYS[f'peers.{k}']}; delete the key")
+    peers = _dataclass(PeerSettings, peers_t, "peers")
+    _within(peers.timeout, "peers.timeout", *PEER_TIMEOUT_RANGE, "s")
+    if peers.timeout > 5.0:
+        log.warning("peers.timeout = %g s: a lost peer's last state is flown around for that long", peers.timeout)
+    if autopilot.telemetry_timeout > 5.0:
+        log.warning("autopilot.telemetry_timeout = %g s: for that long the daemon commands an aircraft it "
+                    "no longer hears", autopilot.telemetry_timeout)
     wind = _dataclass(WindSettings, doc.get("wind", {}), "wind")
     _positive(wind, "wind", ("filter_s",))
+    _within(wind.filter_s, "wind.filter_s", 0.0, 600.0, "s")
+    margin = min(V0 - envelope.airspeed_min, envelope.airspeed_max - V0)
+    if margin < 2.0:
+        log.warning("waiting: V0 = %.1f m/s is %.1f m/s from the envelope %g..%g m/s; the controller has "
+                    "little room to speed up or slow down", V0, margin, envelope.airspeed_min,
+                    envelope.airspeed_max)
+    if gains.K_thetadot == 0.0:
+        log.warning("gains.K_thetadot = 0 (as the paper flew): the along-track speed is not regulated")
     half = 0.5 * (envelope.airspeed_max - envelope.airspeed_min)
     if not 0.0 <= wind.airspeed_margin < half:
         raise MissionError(
@@ -462,6 +533,51 @@ def _dataclass(cls: type, t: Any, where: str) -> Any:
         return cls(**kwargs)
     except TypeError as exc:
         raise MissionError(f"[{where}]: {exc}") from None
+
+
+def _within(v: float, key: str, lo: float, hi: float, unit: str) -> None:
+    """Refuse ``v`` outside [lo, hi] (``lo`` = 0 only bounds from above: positivity is checked apart)."""
+    if not (lo <= v <= hi):
+        u = f" {unit}" if unit else ""
+        raise MissionError(f"{key} = {v:g}: outside {lo:g}..{hi:g}{u}")
+
+
+def _near(p: Point, key: str) -> Point:
+    """A point within MAX_RANGE_M of the origin: farther is a typo (lat/lon 0, km for m)."""
+    d = math.hypot(p.east, p.north)
+    if d > MAX_RANGE_M:
+        raise MissionError(f"{key} is {d / 1000:.0f} km from the origin (at most {MAX_RANGE_M / 1000:g} km): "
+                           f"east = {p.east:.0f}, north = {p.north:.0f} m")
+    return p
+
+
+def _check_separation(team: Team, altitudes: Altitudes, formation: Formation, safety: Safety,
+                      waiting: Waiting) -> None:
+    """Neighbours on layers too close to separate them vertically must be apart horizontally.
+
+    With the layers less than the vertical margin apart (``safety.vertical_margin`` when the
+    mission has one, else ``min_separation``), only the formation's spacing d0 separates
+    polygon neighbours: it must be at least twice ``min_separation`` (the anti-collision
+    potential then never has to hold them off each other for the formation to be met).
+    """
+    if team.n < 2:
+        return
+    margin = float(getattr(safety, "vertical_margin", safety.min_separation))
+    if altitudes.step < margin:
+        if formation.d0 < 2 * safety.min_separation:
+            raise MissionError(
+                f"formation.d0 = {formation.d0:g}: with altitudes.step = {altitudes.step:g} m (less than "
+                f"{margin:g} m) the aircraft share a layer, so d0 must be at least 2 x safety.min_separation "
+                f"= {2 * safety.min_separation:g} m"
+            )
+        m = waiting.M or team.n
+        chord = 2 * waiting.R0 * math.sin(math.pi / m) if m > 1 else math.inf
+        if chord < 2 * safety.min_separation:
+            log.warning("waiting.R0 = %g: neighbours of the splay are %.1f m apart on one layer, less than "
+                        "2 x safety.min_separation", waiting.R0, chord)
+    elif formation.d0 < safety.min_separation:
+        log.warning("formation.d0 = %g m is below safety.min_separation = %g m: only the altitude layers "
+                    "keep the neighbours apart", formation.d0, safety.min_separation)
 
 
 def _positive(obj: Any, where: str, names: tuple[str, ...]) -> None:

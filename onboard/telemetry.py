@@ -220,25 +220,26 @@ class TelemetryFusion:
                 self.unix_minus_boot += (last.boot_ms - sample.boot_ms) * 1e-3 + gap
         self._candidate = []
         self._last = sample
-        self.position = Position(boot_ms, sample.lat, sample.lon, alt, *self._velocity(msg, boot_ms),
-                                 self._heading(msg))
+        vn, ve, vd, vel_ok = self._velocity(msg, boot_ms)
+        # Without a believable velocity for HOLD_S the state is not one to steer by.
+        self.position = Position(boot_ms, sample.lat, sample.lon, alt, vn, ve, vd, self._heading(msg), vel_ok)
         self.alt_rel = alt_rel
         self.position_wall = wall
         return True
 
-    def _velocity(self, msg: Any, boot_ms: int) -> tuple[float, float, float]:
+    def _velocity(self, msg: Any, boot_ms: int) -> tuple[float, float, float, bool]:
+        """(vn, ve, vd, usable): a refused velocity is replaced by the last good one for HOLD_S."""
         vn, ve, vd = msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01
         ok = (INT16_MAX not in (abs(msg.vx), abs(msg.vy), abs(msg.vz))
               and math.hypot(vn, ve) <= self.max_speed and abs(vd) <= self.max_vertical)
         if ok:
             self._vel_boot_ms = boot_ms
-            return vn, ve, vd
+            return vn, ve, vd, True
         self._reject("velocity")
         p = self.position
         if p is not None and self._vel_boot_ms is not None and (boot_ms - self._vel_boot_ms) * 1e-3 <= HOLD_S:
-            return p.vn, p.ve, p.vd
-        self._vel_boot_ms = None
-        return 0.0, 0.0, 0.0
+            return p.vn, p.ve, p.vd, True
+        return 0.0, 0.0, 0.0, False
 
     def _heading(self, msg: Any) -> float | None:
         if msg.hdg == 65535:

@@ -210,3 +210,107 @@ def test_invalid_toml_and_unreadable_files_are_refused(tmp_path):
 
 def test_mission_error_is_a_value_error():
     assert issubclass(MissionError, ValueError)
+
+
+# ---------------------------------------------------------------------------------------------
+# Physical sense: the 23 fuzzed files once accepted, and their like, are each refused by name.
+
+FUZZED = [
+    # one altitude layer, formation neighbours 1 m apart with an 8 m safety distance
+    ({"altitudes__step": 0.0, "formation__d0": 1.0, "safety__min_separation": 8.0}, "formation.d0"),
+    ({"altitudes__step": 5.0, "formation__d0": 10.0}, "formation.d0"),  # 5 m layers < 8 m, d0 < 16
+    ({"altitudes__base": 0.5}, "altitudes.base"),
+    ({"altitudes__base": 9.9}, "altitudes.base"),
+    ({"altitudes__step": 3000.0}, "altitudes.step"),  # the third layer 6060 m above the origin
+    ({"waiting__wp0": {"lat": 0.0, "lon": 0.0}}, "waiting.wp0"),  # ~4,800 km from Toulouse
+    ({"waiting__center": {"lat": 10.0, "lon": 10.0}}, "waiting.center"),
+    ({"route__waypoints": [{"east": 500.0, "north": 300.0}, {"east": 1.0e7, "north": 0.0}]},
+     "route.waypoints[1]"),
+    ({"route__waypoints": [{"east": 50_001.0, "north": 0.0}]}, "route.waypoints[0]"),
+    ({"autopilot__telemetry_timeout": 1e9}, "autopilot.telemetry_timeout"),  # failsafe off
+    ({"autopilot__telemetry_timeout": 0.1}, "autopilot.telemetry_timeout"),
+    ({"peers__timeout": 1e9}, "peers.timeout"),
+    ({"peers__timeout": 0.001}, "peers.timeout"),
+    ({"envelope__airspeed_min": 0.1}, "envelope.airspeed_min"),
+    ({"envelope__airspeed_max": 1000.0}, "envelope.airspeed_max"),
+    ({"envelope__airspeed_min": 15.0}, "waiting.omega0"),  # V0 = 15 on the limit: no room
+    ({"envelope__airspeed_max": 15.0}, "waiting.omega0"),
+    ({"envelope__max_bank_deg": 4.0}, "envelope.max_bank_deg"),
+    ({"envelope__max_climb": 100.0}, "envelope.max_climb"),
+    ({"gains__K_thetadot": 1e12}, "gains.K_thetadot"),
+    ({"gains__K_r": 10001.0}, "gains.K_r"),
+    ({"safety__gain": 1e9}, "safety.gain"),
+    ({"safety__radius": 1e6}, "safety.radius"),
+    ({"waiting__R0": 1e6}, "waiting.R0"),
+    ({"formation__d0": 1e6}, "formation.d0"),
+    ({"route__acceptance_radius": 1e6}, "route.acceptance_radius"),
+    ({"origin__alt": 1e6}, "origin.alt"),
+    ({"origin__lat": 89.9}, "origin.lat"),
+    ({"autopilot__tau_speed": 1e9}, "autopilot.tau_speed"),
+    ({"transitions__dwell_s": 1e9}, "transitions.dwell_s"),
+    ({"team__name": "alpha:1"}, "team.name"),
+    ({"team__name": "a b"}, "team.name"),
+    ({"team__name": "alpha\n"}, "team.name"),
+    ({"team__name": "\u0665"}, "team.name"),  # an Arabic-Indic digit: not ASCII
+    ({"team__name": "x" * 65}, "team.name"),
+]
+
+
+@pytest.mark.parametrize(("changes", "key"), FUZZED)
+def test_missions_without_physical_sense_are_refused_by_key(changes, key):
+    message = refusal(variant(**changes))
+    assert key in message, message
+    assert "\n" not in message  # one line
+
+
+def test_refusals_name_the_value():
+    assert "1e+09" in refusal(variant(autopilot__telemetry_timeout=1e9))
+    assert "4" in refusal(variant(waiting__wp0={"lat": 0.0, "lon": 0.0})) and " km " in refusal(
+        variant(waiting__wp0={"lat": 0.0, "lon": 0.0}))
+    assert "'alpha:1'" in refusal(variant(team__name="alpha:1"))
+    assert "d0 = 1" in refusal(variant(altitudes__step=0.0, formation__d0=1.0))
+
+
+def test_the_limits_themselves_are_flyable():
+    assert loads(variant(altitudes__base=10.0)).altitudes.base == 10.0
+    assert loads(variant(autopilot__telemetry_timeout=10.0, peers__timeout=30.0)).peers.timeout == 30.0
+    assert loads(variant(autopilot__telemetry_timeout=0.2, peers__timeout=0.2)).autopilot.telemetry_timeout == 0.2
+    m = loads(variant(altitudes__step=0.0, formation__d0=16.0))  # one layer: d0 = 2 x min_separation
+    assert m.formation.d0 == 16.0 and m.altitudes.step == 0.0
+    assert loads(variant(route__waypoints=[{"east": 49_000.0, "north": 0.0}])).route.waypoints[0].east == 49_000.0
+    assert loads(variant(gains__K_thetadot=1e4)).gains.K_thetadot == 1e4
+    assert loads(variant(team__name="Team_2.b-3")).team.name == "Team_2.b-3"
+
+
+def test_removed_key_is_refused_saying_it_was_removed():
+    message = refusal(variant(peers__rate_hz=10.0))
+    assert "peers.rate_hz" in message and "removed" in message, message
+
+
+def test_keys_kept_are_documented_as_used():
+    # envelope.max_climb/max_sink are not commanded but bound the telemetry's vertical speed.
+    from onboard.telemetry import TelemetryFusion
+
+    m = loads(variant(envelope__max_climb=2.0, envelope__max_sink=6.0))
+    f = TelemetryFusion(m.origin, 1, envelope=m.envelope)
+    assert f.max_vertical == pytest.approx(max(3 * 6.0, 15.0))
+    assert f.max_speed == pytest.approx(3 * m.envelope.airspeed_max)
+
+
+@pytest.mark.parametrize(("changes", "words"), [
+    ({"peers__timeout": 10.0}, "peers.timeout"),
+    ({"autopilot__telemetry_timeout": 8.0}, "telemetry_timeout"),
+    ({"formation__d0": 5.0}, "formation.d0"),  # layers 20 m apart keep them apart, but it is tight
+    ({"gains__K_thetadot": 0.0}, "K_thetadot"),
+    ({"envelope__airspeed_max": 16.0}, "V0"),
+])
+def test_risky_legal_choices_are_accepted_with_a_warning(changes, words, caplog):
+    with caplog.at_level("WARNING", logger="vlswarm.mission"):
+        loads(variant(**changes))
+    assert words in caplog.text, caplog.text
+
+
+def test_the_example_loads_without_a_warning(caplog):
+    with caplog.at_level("WARNING", logger="vlswarm.mission"):
+        load(PAPER)
+    assert caplog.text == ""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -105,3 +107,234 @@ def test_autopilot_clock_follows_a_faster_autopilot() -> None:
     assert c.rate() == pytest.approx(8.0)
     assert c.now(wall=100.0 + 29 * 0.0125 + 0.05) == pytest.approx(UNIX0 + 2.9 + 0.4)
     assert c.now(wall=200.0) == pytest.approx(UNIX0 + 2.9 + 8.0)  # extrapolation capped at 1 s of wall
+
+
+# ---------------------------------------------------------------------------------------------
+# Nothing impossible reaches the controller: per-field refusals, counted.
+
+LAT0, LON0, _ = ORIGIN.to_geodetic(0.0, 200.0, 0.0)
+ALT0 = 210.0  # m AMSL, 60 m above the origin
+
+
+def flying_fusion(boot_ms: int = 10_000) -> TelemetryFusion:
+    """A fusion that has heard a heartbeat, the clock and one good position at ``boot_ms``."""
+    f = TelemetryFusion(ORIGIN)
+    f.feed(heartbeat(), 0.0)
+    f.feed(system_time(boot_ms - 500), 0.0)
+    assert f.feed(position(boot_ms, LAT0, LON0, ALT0), 0.0)
+    f.feed(_from(mav.MAVLink_vfr_hud_message(15.0, 15.0, 0, 50, ALT0, 0.0)), 0.0)
+    f.feed(_from(mav.MAVLink_attitude_message(boot_ms, 0.0, 0.0, 0.5, 0, 0, 0)), 0.0)
+    return f
+
+
+def fly(f: TelemetryFusion, boot_ms: int, n: int, north: float = 0.0, speed: float = 15.0,
+        wall: float | None = None) -> list[bool]:
+    """n positions 0.1 s apart flying north at ``speed`` from ``north`` m past the start; the ticks."""
+    out = []
+    for i in range(n):
+        lat, lon, _ = ORIGIN.to_geodetic(0.0, 200.0 + north + speed * 0.1 * i, 0.0)
+        t = boot_ms + 100 * i
+        out.append(f.feed(position(t, lat, lon, ALT0, vn=speed), (wall if wall is not None else t / 1000)))
+    return out
+
+
+def finite_state(f: TelemetryFusion) -> None:
+    import math
+
+    own = f.own_state()
+    values = [own.t, *own.pos, *own.vel, own.airspeed]
+    values += [] if own.heading is None else [own.heading]
+    values += [] if own.wind is None else list(own.wind)
+    assert all(math.isfinite(v) for v in values), own
+
+
+@pytest.mark.parametrize("airspeed", [float("inf"), float("-inf"), float("nan"), -1.0, 66.1, 3.4e38])
+def test_impossible_airspeed_is_refused_and_counted(airspeed: float) -> None:
+    f = flying_fusion()
+    f.feed(_from(mav.MAVLink_vfr_hud_message(airspeed, 15.0, 0, 50, ALT0, 0.0)), 0.1)
+    assert f.rejected == {"airspeed": 1}
+    assert f.own_state().airspeed == 15.0  # the last good one
+    finite_state(f)
+    f.feed(_from(mav.MAVLink_vfr_hud_message(65.9, 15.0, 0, 50, ALT0, 0.0)), 0.2)  # < 3 x 22 m/s: possible
+    assert f.own_state().airspeed == pytest.approx(65.9, abs=1e-4) and f.rejected == {"airspeed": 1}
+
+
+@pytest.mark.parametrize("yaw", [float("nan"), float("inf"), 7.0])
+def test_impossible_yaw_and_wind_are_refused(yaw: float) -> None:
+    f = flying_fusion()
+    f.feed(_from(mav.MAVLink_attitude_message(10_050, 0.0, 0.0, yaw, 0, 0, 0)), 0.1)
+    f.feed(_from(mav.MAVLink_wind_message(float("nan"), 5.0, 0.0)), 0.1)
+    f.feed(_from(mav.MAVLink_wind_message(90.0, float("inf"), 0.0)), 0.1)
+    f.feed(_from(mav.MAVLink_wind_message(90.0, 500.0, 0.0)), 0.1)
+    assert f.rejected == {"yaw": 1, "wind": 3}
+    own = f.own_state()
+    assert own.heading == pytest.approx(0.5) and own.wind is None
+    finite_state(f)
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("lat", 2**31 - 1), ("lon", 2**31 - 1), ("lat", 900_000_001), ("lon", -1_800_000_001),
+    ("alt", 2**31 - 1), ("alt", 50_000_000), ("alt", -5_000_000), ("relative_alt", 2**31 - 1),
+])
+def test_impossible_position_is_not_a_tick_then_invalid(field: str, value: int) -> None:
+    f = flying_fusion()
+    good = f.own_state()
+    ticks = []
+    for i in range(1, 16):  # 1.5 s of garbage
+        msg = position(10_000 + 100 * i, LAT0, LON0, ALT0)
+        setattr(msg, field, value)
+        ticks.append(f.feed(msg, 10.0 + 0.1 * i))
+    assert f.rejected == {"position": 15}
+    # Skipped while a good position is less than HOLD_S old; then ticks with the position invalid,
+    # which the daemon answers with LOITER rather than flying on its last setpoint.
+    assert ticks[:10] == [False] * 10 and all(ticks[10:])
+    own = f.own_state()
+    assert not own.position_valid and own.pos == (0.0, 0.0, 0.0)
+    assert own.t == pytest.approx(good.t + 1.5)
+    finite_state(f)
+    assert fly(f, 11_600, 1) == [True] and f.own_state().position_valid  # good again: valid again
+
+
+@pytest.mark.parametrize(("vx", "vz"), [(2**15 - 1, 0), (-(2**15) + 1, 0), (6700, 0), (1500, 1600), (1500, -2**15 + 1)])
+def test_impossible_velocity_is_replaced_by_the_last_good_one_for_a_second(vx: int, vz: int) -> None:
+    f = flying_fusion()
+    for i in range(1, 16):
+        msg = position(10_000 + 100 * i, LAT0, LON0, ALT0)
+        msg.vx, msg.vz = vx, vz
+        assert f.feed(msg, 10.0 + 0.1 * i)
+        own = f.own_state()
+        finite_state(f)
+        if i <= 10:
+            assert own.vel == pytest.approx((0.0, 15.0, 0.0)) and own.position_valid
+        else:
+            assert not own.position_valid
+    assert f.rejected == {"velocity": 15}
+
+
+def test_a_position_jump_is_skipped_and_a_true_one_believed_after_a_second() -> None:
+    f = flying_fusion()
+    assert fly(f, 10_100, 5, north=1.5) == [True] * 5
+    # A single 5 km glitch, then back on track: skipped, counted, nothing else.
+    lat, lon, _ = ORIGIN.to_geodetic(5000.0, 200.0, 0.0)
+    assert not f.feed(position(10_600, lat, lon, ALT0), 10.6)
+    assert fly(f, 10_700, 3, north=10.5) == [True] * 3
+    assert f.rejected == {"position_jump": 1} and f.position_rebases == 0
+    assert f.own_state().pos[0] == pytest.approx(0.0, abs=0.5)
+    # An EKF reset that stays: believed once it has held for CONFIRM_S (1 s) of samples.
+    ticks = []
+    for i in range(15):
+        lat, lon, _ = ORIGIN.to_geodetic(800.0, 200.0 + 1.5 * i, 0.0)
+        ticks.append(f.feed(position(11_000 + 100 * i, lat, lon, ALT0), 11.0 + 0.1 * i))
+    assert ticks[:10] == [False] * 10 and all(ticks[10:])
+    assert f.position_rebases == 1 and f.rejected == {"position_jump": 11}
+    assert f.own_state().pos[0] == pytest.approx(800.0, abs=0.5)
+
+
+def test_what_the_envelope_allows_between_two_samples_is_not_a_jump() -> None:
+    f = flying_fusion()
+    # 3 x 22 m/s over 2 s (a lost sample or two) plus 30 m of GPS correction: 162 m.
+    lat, lon, _ = ORIGIN.to_geodetic(0.0, 200.0 + 160.0, 0.0)
+    assert f.feed(position(12_000, lat, lon, ALT0), 12.0)
+    lat, lon, _ = ORIGIN.to_geodetic(0.0, 200.0 + 160.0 + 200.0, 0.0)
+    assert not f.feed(position(12_100, lat, lon, ALT0), 12.1)  # 200 m in 0.1 s is not
+    assert not f.feed(position(12_200, lat, lon, ALT0 + 100.0), 12.2)  # nor 100 m up
+    assert f.rejected == {"position_jump": 2}
+
+
+def test_duplicate_reordered_and_runaway_time_boot_ms_are_not_ticks() -> None:
+    f = flying_fusion()
+    assert fly(f, 10_100, 3) == [True] * 3
+    t_last = f.time()
+    assert not f.feed(position(10_300, LAT0, LON0, ALT0), 10.3)  # the same sample again
+    assert not f.feed(position(10_200, LAT0, LON0, ALT0), 10.3)  # an older one
+    assert not f.feed(position(2**32 - 1, LAT0, LON0, ALT0), 10.35)  # 49 days ahead, 50 ms of wall later
+    assert f.time() == t_last
+    assert fly(f, 10_400, 2, north=4.5) == [True, True]
+    assert f.time() == pytest.approx(t_last + 0.2)
+    assert f.rejected == {"time_boot_ms": 2, "position_jump": 1}
+
+
+def test_a_reboot_of_the_autopilot_keeps_the_time_moving_forward() -> None:
+    f = flying_fusion(boot_ms=600_000)
+    assert fly(f, 600_100, 5, north=1.5, wall=None) == [True] * 5
+    t_before = f.time()
+    # Rebooted: time_boot_ms starts again near 0; the positions go on.
+    times = []
+    for i in range(20):
+        lat, lon, _ = ORIGIN.to_geodetic(0.0, 200.0 + 9.0 + 1.5 * i, 0.0)
+        if f.feed(position(3_000 + 100 * i, lat, lon, ALT0), 601.0 + 0.1 * i):
+            times.append(f.time())
+    assert len(times) == 10 and f.position_rebases == 1
+    assert times[0] > t_before and times == sorted(times)
+    assert times[0] - t_before == pytest.approx(1.5, abs=0.2)  # the wall time that passed, no more
+
+
+def test_system_time_jumps_are_ignored_until_confirmed_then_reported_once() -> None:
+    f = flying_fusion(boot_ms=10_000)
+    fly(f, 10_100, 1)
+    t0 = f.time()
+    # A glitch of an hour ahead and one of an hour back: ignored, counted.
+    for step in (3600.0, -3600.0):
+        m = mav.MAVLink_system_time_message(int((UNIX0 + step + 10.2) * 1e6), 10_200)
+        f.feed(_from(m), 10.2)
+    assert f.rejected == {"system_time": 2} and f.take_clock_rebase() is None
+    assert fly(f, 10_200, 1, north=1.5) == [True] and f.time() == pytest.approx(t0 + 0.1)
+    # The GPS time really moved 100 s on: believed after CLOCK_CONFIRM_S (3 s) of agreement.
+    for k in range(5):
+        boot = 11_000 + 1000 * k
+        f.feed(_from(mav.MAVLink_system_time_message(int((UNIX0 + 100.0 + boot / 1000) * 1e6), boot)), boot / 1000)
+        if k < 3:
+            assert f.clock_rebases == 0
+    assert f.clock_rebases == 1 and f.rejected == {"system_time": 6}
+    assert f.take_clock_rebase() == pytest.approx(100.0)
+    assert f.take_clock_rebase() is None  # reported once
+    fly(f, 15_100, 1, north=76.5)
+    assert f.time() == pytest.approx(UNIX0 + 100.0 + 15.1)
+
+
+def test_system_time_drift_is_slewed_never_stepped_back() -> None:
+    f = flying_fusion(boot_ms=10_000)
+    times = []
+    for k in range(30):  # the autopilot's clock 1.5 s behind its first SYSTEM_TIME, every second
+        boot = 10_100 + 1000 * k
+        f.feed(_from(mav.MAVLink_system_time_message(int((UNIX0 - 1.5 + boot / 1000) * 1e6), boot)), boot / 1000)
+        for j in range(10):
+            lat, lon, _ = ORIGIN.to_geodetic(0.0, 200.0 + 15.0 * (k + j / 10), 0.0)
+            if f.feed(position(boot + 100 * j, lat, lon, ALT0), (boot + 100 * j) / 1000):
+                times.append(f.time())
+    steps = [b - a for a, b in itertools.pairwise(times)]
+    assert min(steps) == pytest.approx(0.08, abs=1e-5) and max(steps) == pytest.approx(0.1, abs=1e-5)
+    assert f.clock_rebases == 0 and "system_time" not in f.rejected
+    assert f.unix_minus_boot == pytest.approx(UNIX0 - 0.6, abs=1e-5)  # 30 x 20 ms of the 1.5 s
+
+
+def test_fuzzed_telemetry_never_raises_nor_gives_a_non_finite_state() -> None:
+    import random
+
+    rng = random.Random(7)
+    bad = [float("nan"), float("inf"), float("-inf"), 3.4e38, -3.4e38, 0.0, -1.0, 1e9]
+    f = flying_fusion()
+    for i in range(3000):
+        boot = 10_100 + 100 * i
+        kind = rng.randrange(6)
+        if kind == 0:
+            msg = position(boot, LAT0, LON0, ALT0, vn=15.0)
+            for fld, hi in (("lat", 2**31 - 1), ("lon", 2**31 - 1), ("alt", 2**31 - 1),
+                            ("relative_alt", 2**31 - 1), ("vx", 2**15 - 1), ("vz", 2**15 - 1),
+                            ("hdg", 65535), ("time_boot_ms", 2**32 - 1)):
+                if rng.random() < 0.2:
+                    setattr(msg, fld, rng.randint(-hi - 1 if fld not in ("hdg", "time_boot_ms") else 0, hi))
+            f.feed(msg, boot / 1000)
+        elif kind == 1:
+            f.feed(_from(mav.MAVLink_vfr_hud_message(rng.choice(bad), 0, 0, 0, 0, 0)), boot / 1000)
+        elif kind == 2:
+            f.feed(_from(mav.MAVLink_attitude_message(boot, 0, 0, rng.choice(bad), 0, 0, 0)), boot / 1000)
+        elif kind == 3:
+            f.feed(_from(mav.MAVLink_wind_message(rng.choice(bad), rng.choice(bad), 0)), boot / 1000)
+        elif kind == 4:
+            us = rng.choice([0, 1, 2**64 - 1, int((UNIX0 + rng.uniform(-1e6, 1e6)) * 1e6)])
+            f.feed(_from(mav.MAVLink_system_time_message(us, boot)), boot / 1000)
+        else:
+            f.feed(position(boot, LAT0, LON0, ALT0, vn=0.0), boot / 1000)
+        finite_state(f)
+    assert sum(f.rejected.values()) > 1000

@@ -48,8 +48,10 @@ def test_missing_file_and_missing_key(tmp_path: Path) -> None:
 def test_env_hex_and_base64() -> None:
     assert load_key(env={ENV_VAR: RAW.hex()}) == RAW
     assert load_key(env={ENV_VAR: base64.b64encode(RAW).decode()}) == RAW
-    urlsafe = base64.urlsafe_b64encode(b"\xfb\xff" * 16).decode().rstrip("=")
-    assert load_key(env={ENV_VAR: urlsafe}) == b"\xfb\xff" * 16
+    urlsafe_key = bytes(range(0xE0, 0x100))  # base64 of these bytes has '-' and '_'
+    urlsafe = base64.urlsafe_b64encode(urlsafe_key).decode().rstrip("=")
+    assert "-" in urlsafe or "_" in urlsafe
+    assert load_key(env={ENV_VAR: urlsafe}) == urlsafe_key
 
 
 def test_file_wins_over_env(tmp_path: Path) -> None:
@@ -60,13 +62,56 @@ def test_file_wins_over_env(tmp_path: Path) -> None:
 
 def test_raw_binary_file(tmp_path: Path) -> None:
     p = tmp_path / "k"
+    raw = bytes(range(0xC0, 0xE0))
     fd = os.open(p, os.O_WRONLY | os.O_CREAT, 0o600)
-    os.write(fd, b"\xff" * 32)
+    os.write(fd, raw)
     os.close(fd)
-    assert load_key_file(p) == b"\xff" * 32
+    assert load_key_file(p) == raw
 
 
-@pytest.mark.parametrize("text", ["", "zz", "00" * 8, "not base64 !!", "YWJj"])
+@pytest.mark.parametrize(("key", "why"), [
+    (b"\x00" * 32, "every byte is 0x00"),
+    (b"\xff" * 32, "every byte is 0xff"),
+    (b"u" * 32, "every byte is 0x75"),
+    (b"\x01\x02" * 16, "2-byte pattern"),
+    (b"abcdefgh" * 4, "8-byte pattern"),
+    (bytes([1, 2, 3, 4, 5, 6, 7] * 4 + [7, 6, 5, 4]), "only 7 distinct"),
+])
+def test_weak_keys_are_refused_from_every_source(tmp_path: Path, key: bytes, why: str) -> None:
+    for text in (key.hex(), base64.b64encode(key).decode()):
+        with pytest.raises(SwarmKeyError, match=why):
+            parse_key(text)
+        with pytest.raises(SwarmKeyError, match=why):
+            load_key(env={ENV_VAR: text})
+    p = tmp_path / "k"
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT, 0o600)
+    os.write(fd, key)  # raw, 32 bytes (ASCII ones read as base64 text: weak all the same)
+    os.close(fd)
+    with pytest.raises(SwarmKeyError, match="weak key") as info:
+        load_key_file(p)
+    assert str(p) in str(info.value)
+    with pytest.raises(SwarmKeyError, match=why):
+        write_key_file(tmp_path / "new", key)
+    assert not (tmp_path / "new").exists()
+
+
+def test_text_file_of_a_weak_key_is_not_taken_as_raw_bytes(tmp_path: Path) -> None:
+    # 32 hex digits of zeros: before, refused as a 16-byte key, it fell back to 32 raw '0' bytes.
+    p = tmp_path / "k"
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT, 0o600)
+    os.write(fd, b"0" * 32)
+    os.close(fd)
+    with pytest.raises(SwarmKeyError, match="weak key"):
+        load_key_file(p)
+
+
+def test_generated_and_demo_keys_pass_the_strength_check() -> None:
+    for _ in range(200):
+        assert keys.check_key_strength(keys.generate_key())
+    assert keys.check_key_strength(keys.insecure_key())
+
+
+@pytest.mark.parametrize("text", ["", "zz", "00" * 8, "not base64 !!", "YWJj", "00" * 32, "  \n"])
 def test_bad_keys_refused(text: str) -> None:
     with pytest.raises(SwarmKeyError):
         parse_key(text)

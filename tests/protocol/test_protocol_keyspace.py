@@ -1,0 +1,72 @@
+"""The key space parses what arrives from the network strictly: a sysid is ASCII 1..255."""
+
+from __future__ import annotations
+
+import pytest
+
+from protocol import keyspace
+from protocol.errors import KeyspaceError
+
+
+@pytest.mark.parametrize("tail", [
+    "\u0662",  # ARABIC-INDIC DIGIT TWO: int() reads it as 2
+    "\u00b2",  # SUPERSCRIPT TWO: isdigit() is True, int() raises ValueError
+    "\uff12",  # FULLWIDTH DIGIT TWO
+    "",
+    "007",  # not the form we publish: one sysid would have two names
+    "0",
+    "256",
+    "-1",
+    "+1",
+    " 1",
+    "1 ",
+    "1\n",
+    "1_0",
+    "1e2",
+    "99999999999999999999999",
+    "*",
+])
+def test_hostile_sysids_are_refused(tail: str) -> None:
+    key = f"vlswarm/paper/alive/{tail}"
+    assert keyspace.parse_sysid(tail) is None
+    assert keyspace.try_sysid_of(key) is None
+    with pytest.raises(KeyspaceError):  # only KeyspaceError, which every callback catches
+        keyspace.sysid_of(key)
+
+
+@pytest.mark.parametrize(("tail", "sysid"), [("1", 1), ("2", 2), ("42", 42), ("255", 255)])
+def test_canonical_sysids_are_read(tail: str, sysid: int) -> None:
+    assert keyspace.parse_sysid(tail) == sysid
+    assert keyspace.sysid_of(f"vlswarm/paper/state/{tail}") == sysid
+    assert keyspace.try_sysid_of(keyspace.alive_key("paper", sysid)) == sysid
+
+
+def test_what_is_not_a_string_is_not_a_sysid() -> None:
+    class Hostile:
+        def __str__(self) -> str:
+            raise RuntimeError("boom")
+
+    assert keyspace.parse_sysid(None) is None
+    assert keyspace.parse_sysid(2) is None  # type: ignore[arg-type]
+    assert keyspace.try_sysid_of(Hostile()) is None
+    assert keyspace.try_sysid_of("vlswarm/paper/cmd") is None
+
+
+@pytest.mark.parametrize("name", ["alpha:1", "a b", "a/b", "a*", "$x", "a#", "a?", "x" * 65, "",
+                                  "alpha\n", "\u0665", "caf\u00e9", "a@b"])
+def test_one_swarm_name_rule(name: str) -> None:
+    with pytest.raises(KeyspaceError, match="1-64 of"):
+        keyspace.check_swarm(name)
+    with pytest.raises(KeyspaceError):
+        keyspace.prefix(name)
+
+
+@pytest.mark.parametrize("name", ["paper", "Team_2.b-3", "x" * 64, "a"])
+def test_swarm_names_that_follow_the_rule(name: str) -> None:
+    assert keyspace.check_swarm(name) == name
+    assert keyspace.state_key(name, 3) == f"vlswarm/{name}/state/3"
+
+
+def test_bool_is_not_a_sysid() -> None:
+    with pytest.raises(KeyspaceError):
+        keyspace.state_key("paper", True)
