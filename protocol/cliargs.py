@@ -22,11 +22,10 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def sysid(text: str) -> int:
-    """A MAVLink system id, 1..255."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    """A MAVLink system id, 1..255, in ASCII digits (``int`` would read '٢' as 2)."""
+    if not (text.isascii() and text.strip().isdigit()):
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}")
+    v = int(text)
     if not 1 <= v <= 255:
         raise argparse.ArgumentTypeError(f"must be in 1..255, got {v}")
     return v

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -84,12 +86,36 @@ def key_file(tmp_path: Path) -> Path:
     return p
 
 
-def broken_mission(tmp_path: Path) -> Path:
-    text = MISSION.read_text().replace("R0 = 60.0", "R0 = -60.0")
-    assert "R0 = -60.0" in text
+def broken_mission(tmp_path: Path, *changes: tuple[str, str]) -> Path:
+    text = MISSION.read_text()
+    for old, new in changes or (("R0 = 60.0", "R0 = -60.0"),):
+        assert old in text
+        text = text.replace(old, new, 1)
     p = tmp_path / "broken.toml"
     p.write_text(text)
     return p
+
+
+def weak_key(tmp_path: Path) -> Path:
+    p = tmp_path / "zero.key"
+    write_key_file(p, bytes(range(32)))  # write_key_file refuses a weak key: write one by hand
+    p.write_text("00" * 32 + "\n")
+    return p
+
+
+def zenoh_file(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "z.json5"
+    p.write_text(text)
+    return p
+
+
+def _m(tmp: Path, key: Path, u: str, *changes: tuple[str, str]) -> list[str]:
+    return ["--mission", str(broken_mission(tmp, *changes)), "--mavlink", u, "--key-file", str(key)]
+
+
+def _z(tmp: Path, key: Path, u: str, text: str) -> list[str]:
+    return ["--mission", str(MISSION), "--mavlink", u, "--key-file", str(key),
+            "--zenoh-config", str(zenoh_file(tmp, text))]
 
 
 CASES = {
@@ -109,6 +135,36 @@ CASES = {
                                                   "--zenoh-config", str(tmp / "nope.json5")], 2, ("--zenoh-config",)),
 }
 
+# Found by fuzzing: each of these once went through to the autopilot (HEARTBEATs, stream
+# requests, PARAM_SET TKOFF_ALT) before being refused, or was not refused at all.
+LATE_CASES = {
+    "team name with a colon": (lambda tmp, key, u: _m(tmp, key, u, ('name = "paper"', 'name = "alpha:1"')),
+                               2, ("team.name", "'alpha:1'")),
+    "malformed zenoh config": (lambda tmp, key, u: _z(tmp, key, u, "{ mode: "), 2,
+                               ("--zenoh-config", "line 1, column 9")),
+    "zenoh mode unknown": (lambda tmp, key, u: _z(tmp, key, u, '{ mode: "sideways" }'), 2, ("sideways",)),
+    "zenoh endpoint bad": (lambda tmp, key, u: _z(tmp, key, u, '{ listen: { endpoints: ["tcp/127.0.0.1:x"] } }'),
+                           2, ("--zenoh-config", "invalid port")),
+    "all-zero key": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u, "--key-file",
+                                          str(weak_key(tmp))], 2, ("weak key", "0x00")),
+    "telemetry failsafe off": (lambda tmp, key, u: _m(tmp, key, u,
+                                                      ("[wind]", "[autopilot]\ntelemetry_timeout = 1e9\n[wind]")),
+                               2, ("autopilot.telemetry_timeout", "1e+09")),
+    "wp0 at lat 0 lon 0": (lambda tmp, key, u: _m(tmp, key, u, ("wp0 = { east = 0.0, north = 140.0 }",
+                                                              "wp0 = { lat = 0.0, lon = 0.0 }")),
+                           2, ("waiting.wp0", "km from the origin")),
+    "one layer, d0 = 1": (lambda tmp, key, u: _m(tmp, key, u, ("d0 = 30.0", "d0 = 1.0"), ("step = 20.0", "step = 0.0")),
+                          2, ("formation.d0 = 1", "min_separation")),
+    "removed key": (lambda tmp, key, u: _m(tmp, key, u, ("[wind]", "[peers]\nrate_hz = 10.0\n[wind]")), 2,
+                    ("peers.rate_hz", "removed")),
+    "connect timeout nan": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u, "--key-file", str(key),
+                                                 "--connect-timeout", "nan"], 2, ("--connect-timeout",)),
+    "sysid 0": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u, "--sysid", "0",
+                                     "--key-file", str(key)], 2, ("--sysid",)),
+    "sysid arabic two": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u, "--sysid", "\u0662",
+                                              "--key-file", str(key)], 2, ("--sysid",)),
+}
+
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_bad_input_is_refused_before_connecting(case: str, stub: SwarmThread, tmp_path: Path, key_file: Path) -> None:
@@ -119,6 +175,80 @@ def test_bad_input_is_refused_before_connecting(case: str, stub: SwarmThread, tm
     after = snapshot(stub)
     assert after == before  # no connection, no message; still disarmed, mode unchanged
     assert after[2] is False and after[3] == Mode.MANUAL
+
+
+class Listener:
+    """A plain TCP listener standing for the autopilot: counts connections and bytes received."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen()
+        self.port = self.sock.getsockname()[1]
+        self.connections = 0
+        self.received = 0
+        self._stop = False
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        self.sock.settimeout(0.1)
+        while not self._stop:
+            try:
+                conn, _ = self.sock.accept()
+            except (TimeoutError, OSError):
+                continue
+            self.connections += 1
+            conn.settimeout(0.1)
+            with conn:
+                while not self._stop:
+                    try:
+                        data = conn.recv(4096)
+                    except TimeoutError:
+                        continue
+                    except OSError:
+                        break
+                    if not data:
+                        break
+                    self.received += len(data)
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(5)
+        self.sock.close()
+
+
+@pytest.fixture
+def listener() -> Iterator[Listener]:
+    h = Listener()
+    try:
+        yield h
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("case", list(LATE_CASES))
+def test_bad_input_is_refused_before_the_first_byte(case: str, listener: Listener, tmp_path: Path,
+                                                    key_file: Path) -> None:
+    make, status, words = LATE_CASES[case]
+    r = run_daemon(make(tmp_path, key_file, f"tcp:127.0.0.1:{listener.port}"))
+    assert_refused(r, status, *words)
+    assert ".rs" not in r.stderr and "cargo" not in r.stderr
+    assert (listener.connections, listener.received) == (0, 0)
+
+
+def test_a_good_zenoh_config_passes_the_preflight_and_the_daemon_connects(listener: Listener, tmp_path: Path,
+                                                                          key_file: Path) -> None:
+    # The control for the cases above: with everything right, the listener does hear the daemon
+    # (and, as it answers nothing, the daemon gives up on the heartbeat at its timeout).
+    from protocol.zconfig import loopback_config_text
+
+    port = free_ports(1)[0]
+    z = zenoh_file(tmp_path, loopback_config_text([f"tcp/127.0.0.1:{port}"], []))
+    r = run_daemon(["--mission", str(MISSION), "--mavlink", f"tcp:127.0.0.1:{listener.port}", "--key-file",
+                    str(key_file), "--zenoh-config", str(z), "--connect-timeout", "2"])
+    assert_refused(r, 1, "no autopilot heartbeat")
+    assert listener.connections == 1 and listener.received == 0  # connected; silent to a silent peer
 
 
 def test_group_readable_key_file_is_refused(stub: SwarmThread, key_file: Path) -> None:

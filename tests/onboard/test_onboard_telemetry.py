@@ -338,3 +338,41 @@ def test_fuzzed_telemetry_never_raises_nor_gives_a_non_finite_state() -> None:
             f.feed(position(boot, LAT0, LON0, ALT0, vn=0.0), boot / 1000)
         finite_state(f)
     assert sum(f.rejected.values()) > 1000
+
+
+# ---------------------------------------------------------------------------------------------
+# No command with a non-finite parameter leaves the link.
+
+
+class _Wire:
+    """Stands for pymavlink's connection: its ``mav`` packs into ``data``."""
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.mav = mav.MAVLink(self, srcSystem=255, srcComponent=191)
+
+    def write(self, b: bytes) -> None:
+        self.data += b
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_non_finite_commands_are_refused_counted_and_logged_once(bad: float, caplog) -> None:
+    from onboard.core import MavCommand
+    from onboard.mavlink_link import LinkConfig, MavlinkLink
+
+    link = MavlinkLink(LinkConfig("tcp:127.0.0.1:5760"))
+    link.conn = _Wire()
+    speed = MavCommand(43000, (0.0, bad, 0.0, 0.0, 0.0, 0.0, 0.0))  # GUIDED_CHANGE_SPEED
+    heading = MavCommand(43002, (0.0, bad, 5.0, 0.0, 0.0, 0.0, 0.0))
+    reposition = MavCommand(192, (0.0, 0.0, 0.0, 0.0, bad, 1.48, 100.0), is_int=True)
+    far = MavCommand(192, (0.0, 0.0, 0.0, 0.0, 400.0, 1.48, 100.0), is_int=True)  # x beyond int32
+    with caplog.at_level("ERROR", logger="vlswarm.mavlink"):
+        for _ in range(5):
+            for c in (speed, heading, reposition, far):
+                assert link.send_command(1, c) is False
+        assert not link.set_param(1, "TKOFF_ALT", bad)
+    assert link.conn.data == b""  # not a byte
+    assert link.sent == 0 and sum(link.refused.values()) == 21 and len(link.refused) == 5
+    assert len(caplog.records) == 5  # once per reason
+    assert link.send_command(1, MavCommand(43000, (0.0, 15.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
+    assert link.sent == 1 and len(link.conn.data) > 0

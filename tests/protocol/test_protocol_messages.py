@@ -205,3 +205,38 @@ def test_status_from_si_clamps_and_keeps_unknowns() -> None:
     assert s.peers == 255 and s.telemetry_age == pytest.approx(65.534)
     assert s.rejected_by_reason()["auth"] == 0xFFFF and s.rejected_by_reason()["replay"] == 3
     assert decode(s.encode(KEY), KEY) == s
+
+
+def test_status_from_non_finite_values_never_raises() -> None:
+    import math
+
+    from protocol.messages import STATUS_UNKNOWN, Status, decode
+
+    key = bytes(range(32))
+    for v in (math.inf, -math.inf, math.nan, 1e300):
+        st = Status.from_si(sysid=1, seq=1, time_s=1.7e9, phase=2, mode=15, health=3, airspeed=v,
+                            slot_distance=v, peers=3, telemetry_age=v, rejected={"auth": v}, nacks=0)
+        back = decode(st.encode(key), key)
+        assert 0 <= back.airspeed_cms <= 0xFFFE
+        if math.isnan(v):
+            assert back.airspeed_cms == 0 and back.slot_dm == STATUS_UNKNOWN and back.telemetry_age_ms == STATUS_UNKNOWN
+        elif v > 0:
+            assert back.airspeed_cms == 0xFFFE and back.slot_dm == 0xFFFE
+    st = Status.from_si(sysid=1, seq=1, time_s=math.nan, phase=0, mode=math.nan, health=0, airspeed=0.0,
+                        slot_distance=None, peers=math.inf, telemetry_age=None, rejected={}, nacks=math.inf)
+    assert st.time_ms == 0 and st.peers == 255 and st.nacks == 0xFFFF
+
+
+def test_agent_state_refuses_non_finite_positions_by_name() -> None:
+    import math
+
+    import pytest
+
+    from protocol.messages import AgentState
+
+    base = dict(sysid=1, seq=1, time_s=1.7e9, lat=43.5, lon=1.4, alt=200.0, vn=1.0, ve=2.0, vd=0.0, phase=1)
+    for name in ("lat", "lon", "alt", "time_s", "vn"):
+        with pytest.raises(ValueError, match=name):
+            AgentState.from_si(**{**base, name: math.nan})
+    st = AgentState.from_si(**{**base, "ve": math.inf, "vd": -math.inf})
+    assert (st.ve_cms, st.vd_cms) == (32767, -32768)

@@ -56,3 +56,52 @@ def test_bad_configs(tmp_path: Path) -> None:
         make_config(ZenohSettings(config_file=str(bad)))
     with pytest.raises(LinkError):
         make_config(ZenohSettings(mode="sideways"))
+
+
+@pytest.mark.parametrize(("text", "words"), [
+    ("{ mode: ", ("expected", "line 1, column 9")),
+    ('{ mode: "sideways" }', ("unknown variant `sideways`", "line 1, column 9")),
+    ("{ foo: 1 }", ("unknown field `foo`",)),
+    ('{ listen: { endpoints: ["tcp/127.0.0.1:notaport"] } }', ("invalid port",)),
+    ('{ connect: { endpoints: ["bogus/1.2.3.4:7447"] } }', ("bogus",)),
+])
+def test_zenoh_errors_are_one_line_without_rust_paths(tmp_path: Path, text: str, words: tuple[str, ...]) -> None:
+    from protocol.zconfig import preflight
+
+    f = tmp_path / "z.json5"
+    f.write_text(text)
+    with pytest.raises(LinkError) as info:
+        preflight(ZenohSettings(config_file=str(f)))
+    msg = str(info.value)
+    assert "\n" not in msg and ".rs" not in msg and "cargo" not in msg and "^" not in msg, msg
+    for w in words:
+        assert w in msg, msg
+    assert info.value.__cause__ is None  # nothing for a traceback to show
+
+
+def test_preflight_finds_a_taken_port_and_leaves_a_free_one_free(tmp_path: Path) -> None:
+    import socket
+
+    from protocol.zconfig import loopback_config_text, open_session, preflight
+    from sitl.ports import free_ports
+
+    port = free_ports(1)[0]
+    f = tmp_path / "z.json5"
+    f.write_text(loopback_config_text([f"tcp/127.0.0.1:{port}"], []))
+    s = ZenohSettings(config_file=str(f))
+    preflight(s)
+    open_session(s).close()  # the pre-flight's listener is gone: the daemon can take the port
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", port))
+        taken.listen()
+        with pytest.raises(LinkError, match="Address already in use") as info:
+            preflight(s)
+    assert ".rs" not in str(info.value)
+
+
+def test_error_text_of_plain_and_odd_errors() -> None:
+    from protocol.zconfig import zenoh_error_text
+
+    assert zenoh_error_text(ValueError("plain")) == "plain"
+    assert zenoh_error_text("x at /root/.cargo/a/lib.rs:12.") == "x"
+    assert zenoh_error_text(RuntimeError("")) == "RuntimeError"
