@@ -4,7 +4,8 @@ Each case runs the real daemon process against a stub vehicle that is listening,
 three things: the exit status (2 for bad input, 1 for an autopilot that cannot be reached or is
 the wrong one), exactly one line on stderr naming the problem (no traceback), and that the stub
 saw nothing from the daemon: no connection for what is refused at start-up, no MAVLink message
-at all for an autopilot that is refused once heard.
+at all for an autopilot that is refused once heard. The cases found by fuzzing (``LATE_CASES``)
+run against a plain TCP listener instead, which counts connections and bytes: zero of each.
 """
 
 from __future__ import annotations

@@ -70,3 +70,37 @@ def test_swarm_names_that_follow_the_rule(name: str) -> None:
 def test_bool_is_not_a_sysid() -> None:
     with pytest.raises(KeyspaceError):
         keyspace.state_key("paper", True)
+
+
+@pytest.mark.integration
+def test_hostile_liveliness_tokens_over_real_zenoh_are_ignored_without_errors(caplog) -> None:
+    """``alive/٢`` once joined as sysid 2; ``alive/²`` raised in a callback thousands of times."""
+    import time
+
+    from onboard.peers import PeerLink, PeerLinkConfig
+    from protocol.zconfig import ZenohSettings, open_session
+    from sitl.ports import free_ports
+
+    port = free_ports(1)[0]
+    agent = PeerLink(PeerLinkConfig(swarm="paper", sysid=1, team=frozenset({1, 2, 3}),
+                                    zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",))), bytes(range(32)))
+    agent.open()
+    hostile = open_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+    tokens = []
+    try:
+        for tail in ("\u0662", "\u00b2", "007", "256", "-1", "3"):  # "3" last: the control
+            tokens.append(hostile.liveliness().declare_token(f"vlswarm/paper/alive/{tail}"))
+        deadline = time.monotonic() + 10
+        joined: list[int] = []
+        while 3 not in joined:
+            joined += [e.sysid for e in agent.take_membership_events() if e.kind == "join"]
+            assert time.monotonic() < deadline, "the control token alive/3 never arrived"
+            time.sleep(0.01)
+        assert joined == [3]  # not 2 for '٢', nor 7 for '007'
+        assert agent.counters()["callback_errors"] == 0
+        assert "Traceback" not in caplog.text
+    finally:
+        for t in tokens:
+            t.undeclare()
+        hostile.close()
+        agent.close()
