@@ -312,6 +312,9 @@ def _build(doc: dict[str, Any]) -> Mission:
     if abs(origin.lat) > 85:
         raise MissionError(f"origin.lat = {origin.lat}: the local frame is not flat this close to a pole")
     _within(origin.alt, "origin.alt", -500.0, 9000.0, "m AMSL")
+    if origin.lat == 0.0 and origin.lon == 0.0:
+        log.warning("origin = (0, 0): the value of an unset field; ArduPlane also reports 0, 0 before its "
+                    "EKF has an origin, which the daemon takes as no position")
     team_t = _table(doc, "team")
     _no_unknown(team_t, {"name", "sysids"}, "team")
     name = team_t.get("name", "vlswarm")

@@ -303,6 +303,7 @@ def test_keys_kept_are_documented_as_used():
     ({"formation__d0": 5.0}, "formation.d0"),  # layers 20 m apart keep them apart, but it is tight
     ({"gains__K_thetadot": 0.0}, "K_thetadot"),
     ({"envelope__airspeed_max": 16.0}, "V0"),
+    ({"origin__lat": 0.0, "origin__lon": 0.0}, "origin = (0, 0)"),
 ])
 def test_risky_legal_choices_are_accepted_with_a_warning(changes, words, caplog):
     with caplog.at_level("WARNING", logger="vlswarm.mission"):
