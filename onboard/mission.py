@@ -266,7 +266,12 @@ class Mission:
 
     def formation_radius(self, n: int) -> float:
         """r0 of Phases 3-4, d0 / (2 sin(pi/N)) (Table I); 0 for a team of one."""
-        return self.formation.d0 / (2.0 * math.sin(math.pi / n)) if n > 1 else 0.0
+        return self.formation_radius_of(self.formation.d0, n)
+
+    @staticmethod
+    def formation_radius_of(d0: float, n: int) -> float:
+        """d0 / (2 sin(pi/N)) (Table I), 0 for a team of one."""
+        return d0 / (2.0 * math.sin(math.pi / n)) if n > 1 else 0.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -413,6 +418,8 @@ def _build(doc: dict[str, Any]) -> Mission:
         raise MissionError(f"altitudes.step = {altitudes.step}: the highest layer would be {top:g} m above "
                            f"the origin (at most {MAX_TOP_ALT:g})")
     formation = _dataclass(Formation, doc.get("formation", {}), "formation")
+    if formation.constraint_bearing_deg is not None:
+        _within(formation.constraint_bearing_deg, "formation.constraint_bearing_deg", -360.0, 360.0, "deg")
     if formation.d0 <= 0:
         raise MissionError(f"formation.d0 = {formation.d0}: the formation distance must be positive")
     _within(formation.d0, "formation.d0", 0.0, 2000.0, "m")
@@ -424,7 +431,7 @@ def _build(doc: dict[str, Any]) -> Mission:
         if isinstance(v, float) and v > MAX_GAIN:
             raise MissionError(f"gains.{g.name} = {v}: above {MAX_GAIN:g}, not a gain this controller "
                                "can fly (a unit or exponent typo?)")
-    for g in ("K_r", "K_rdot", "K_theta", "K_pattern"):
+    for g in ("K_r", "K_rdot", "K_theta", "K_pattern", "vl_max_accel"):
         if getattr(gains, g) <= 0:
             raise MissionError(f"gains.{g} = {getattr(gains, g)}: must be positive (Theorem 2.2)")
     safety = _dataclass(Safety, doc.get("safety", {}), "safety")
@@ -435,18 +442,31 @@ def _build(doc: dict[str, Any]) -> Mission:
             f"{safety.radius}, where anti-collision starts acting"
         )
     _within(safety.radius, "safety.radius", 0.0, 500.0, "m")
+    _within(safety.min_separation, "safety.min_separation", 2.0, 500.0, "m")  # below 2 m: a wingspan
     _within(safety.gain, "safety.gain", 0.0, MAX_GAIN, "")
     _check_separation(team, altitudes, formation, safety, waiting)
     transitions = _dataclass(Transitions, doc.get("transitions", {}), "transitions")
     _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions)))
+    # Tolerances wider than what they measure would make a criterion always true.
     _within(transitions.dwell_s, "transitions.dwell_s", 0.0, 600.0, "s")
-    _within(transitions.filter_s, "transitions.filter_s", 0.0, 600.0, "s")
+    _within(transitions.filter_s, "transitions.filter_s", 0.1, 600.0, "s")  # 0.1 s: one tick
+    _within(transitions.radius_tol, "transitions.radius_tol", 0.0, R0, "m (waiting.R0)")
+    _within(transitions.formation_tol, "transitions.formation_tol", 0.0,
+            max(Mission.formation_radius_of(formation.d0, team.n), 1.0), "m (the formation's radius)")
+    _within(transitions.sync_spread_deg, "transitions.sync_spread_deg", 0.0, 180.0, "deg")
+    _within(transitions.xd_tol_deg, "transitions.xd_tol_deg", 0.0, 180.0, "deg")
+    # |p_1| from 0 to 1 alone spans K_1·N/2 of the potential (Eq. 1): an eps that wide accepts any pattern.
+    _within(transitions.potential_eps, "transitions.potential_eps", 0.0, 0.5 * gains.K_pattern * team.n,
+            "(half of K_pattern x N)")
     autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
     _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
     _within(autopilot.telemetry_timeout, "autopilot.telemetry_timeout", *TELEMETRY_TIMEOUT_RANGE, "s")
     _within(autopilot.tau_speed, "autopilot.tau_speed", 0.1, 60.0, "s")
     _within(autopilot.tau_course, "autopilot.tau_course", 0.1, 60.0, "s")
-    _within(autopilot.max_commands_per_s, "autopilot.max_commands_per_s", 0.0, 100.0, "")
+    _within(autopilot.max_commands_per_s, "autopilot.max_commands_per_s", 1.0, 100.0, "")
+    _within(autopilot.deadband_speed, "autopilot.deadband_speed", 0.0, 5.0, "m/s")
+    _within(autopilot.deadband_course_deg, "autopilot.deadband_course_deg", 0.0, 30.0, "deg")
+    _within(autopilot.deadband_alt, "autopilot.deadband_alt", 0.0, 20.0, "m")
     peers_t = _table(doc, "peers")
     for k in peers_t:
         if f"peers.{k}" in REMOVED_KEYS:
@@ -460,7 +480,7 @@ def _build(doc: dict[str, Any]) -> Mission:
                     "no longer hears", autopilot.telemetry_timeout)
     wind = _dataclass(WindSettings, doc.get("wind", {}), "wind")
     _positive(wind, "wind", ("filter_s",))
-    _within(wind.filter_s, "wind.filter_s", 0.0, 600.0, "s")
+    _within(wind.filter_s, "wind.filter_s", 0.1, 600.0, "s")
     margin = min(V0 - envelope.airspeed_min, envelope.airspeed_max - V0)
     if margin < 2.0:
         log.warning("waiting: V0 = %.1f m/s is %.1f m/s from the envelope %g..%g m/s; the controller has "
