@@ -27,6 +27,10 @@ log = logging.getLogger("vlswarm.mavlink")
 COMP_ONBOARD_COMPUTER = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 COMP_AUTOPILOT = 1
 
+# SET_ATTITUDE_TARGET type_mask: ignore the attitude (128), pitch rate (2), yaw rate (4) and
+# throttle (64); ArduPlane then forces the roll alone.
+ROLL_ONLY_MASK = 128 | 64 | 4 | 2
+
 # The telemetry the loop needs, with the intervals it needs them at (autopilot seconds).
 STREAMS: dict[str, float] = {
     "GLOBAL_POSITION_INT": 0.1,  # the 10 Hz tick
@@ -36,6 +40,7 @@ STREAMS: dict[str, float] = {
     "GPS_RAW_INT": 0.5,  # fix type: GPS valid or not
     "EXTENDED_SYS_STATE": 1.0,  # landed state
     "SYS_STATUS": 1.0,
+    "HOME_POSITION": 2.0,  # TKOFF_ALT is above home: ArduPlane's GLOBAL_POSITION_INT.alt is 0 until then
 }
 
 _URL_FORMS = (
@@ -145,6 +150,14 @@ class MavlinkLink:
             self.send_errors += 1
             return False
 
+    def _refuse(self, reason: str) -> bool:
+        """Count a message that must not leave; log the first of each reason. Always False."""
+        n = self.refused.get(reason, 0)
+        self.refused[reason] = n + 1
+        if n == 0:
+            log.error("not sending %s; counted, further ones not logged", reason)
+        return False
+
     def send_command(self, target: int, cmd: MavCommand) -> bool:
         """Put one core command on the link (COMMAND_INT with its frame, or COMMAND_LONG).
 
@@ -156,11 +169,7 @@ class MavlinkLink:
         p = cmd.params
         reason = _refusal(cmd)
         if reason is not None:
-            n = self.refused.get(reason, 0)
-            self.refused[reason] = n + 1
-            if n == 0:
-                log.error("not sending %s; counted, further ones not logged", reason)
-            return False
+            return self._refuse(reason)
         if cmd.is_int:
             # COMMAND_INT carries x/y as degrees * 1e7 and z as a float.
             return self._guard(
@@ -170,6 +179,21 @@ class MavlinkLink:
             )
         return self._guard(
             self.conn.mav.command_long_send, target, COMP_AUTOPILOT, cmd.command, 0, *(float(x) for x in p)
+        )
+
+    def send_roll(self, target: int, roll: float) -> bool:
+        """SET_ATTITUDE_TARGET that forces the roll only (rad, right wing down positive).
+
+        ArduPlane reads the type mask inverted: with the attitude ignored (bit 7) and the roll
+        rate bit clear, only the roll of the quaternion is taken; pitch, yaw and throttle stay
+        with TECS and the navigation (GCS_MAVLINK_Plane::handle_set_attitude_target).
+        """
+        assert self.conn is not None
+        if not math.isfinite(roll):
+            return self._refuse(f"SET_ATTITUDE_TARGET roll {roll}")
+        q = [math.cos(roll / 2.0), math.sin(roll / 2.0), 0.0, 0.0]
+        return self._guard(
+            self.conn.mav.set_attitude_target_send, 0, target, COMP_AUTOPILOT, ROLL_ONLY_MASK, q, 0.0, 0.0, 0.0, 0.0,
         )
 
     def heartbeat(self) -> bool:
@@ -187,11 +211,7 @@ class MavlinkLink:
         """
         assert self.conn is not None
         if not math.isfinite(value):
-            reason = f"PARAM_SET {name} {value}"
-            self.refused[reason] = self.refused.get(reason, 0) + 1
-            if self.refused[reason] == 1:
-                log.error("not sending %s; counted, further ones not logged", reason)
-            return False
+            return self._refuse(f"PARAM_SET {name} {value}")
         return self._guard(
             self.conn.mav.param_set_send, target, COMP_AUTOPILOT, name.encode(), float(value),
             mavutil.mavlink.MAV_PARAM_TYPE_REAL32,

@@ -180,13 +180,34 @@ class Gains:
     vl_max_accel: float = 100.0  # m/s², cap on the VL's acceleration on the route
 
 
+LONE_BEHAVIOURS = ("route", "hold")
+
+
 @dataclass(frozen=True, slots=True)
 class Safety:
-    """Anti-collision by an artificial potential on 3-D distance (Section III-B)."""
+    """Anti-collision (Section III-B) and what a team reduced to one aircraft does.
 
-    radius: float = 15.0  # active only inside this 3-D distance
-    gain: float = 60.0
+    The potential acts on horizontal distance between aircraft less than ``vertical_margin``
+    apart in altitude (altitude holds are good to a few metres, not to zero: two layers closer
+    than that are one layer); pairs farther apart vertically are left to their layers. It is
+    evaluated at the horizontal closest approach within ``horizon_s`` on the current relative
+    velocity, so that two aircraft on a collision course turn before they are inside ``radius``.
+
+    ``lone``: a survivor alone in Phases 2-4 either flies on as its own virtual leader
+    ("route": the waiting circle in Phase 3, the waypoints in Phase 4, then circles the last
+    one) or stops the mission ("hold": circles the waiting circle with the Phase 1 law in
+    Phases 2-3, and the waypoint it was flying to in Phase 4), until an operator's command.
+    """
+
+    radius: float = 15.0  # active only inside this horizontal distance
+    # 60 pushed 0.06 m/s² at 8 m: two fixed wings on a collision course met within 1 m. 3000
+    # gives 2.7 m/s² there (40 % of the bank limit's turn) and kept >= 9.4 m in the crossings
+    # of tests/sim/test_sim_safety.py.
+    gain: float = 3000.0
     min_separation: float = 8.0  # the safety distance a flight is judged against
+    vertical_margin: float = 10.0  # m: pairs closer than this in altitude are judged horizontally
+    horizon_s: float = 5.0  # s of look-ahead to the closest approach; 0: the present distance
+    lone: str = "route"
 
 
 @dataclass(frozen=True, slots=True)
@@ -200,6 +221,12 @@ class Transitions:
     xd_tol_deg: float = 10.0  # VL within this arc of X_d
     formation_tol: float = 2.0  # |r - r0| of every member before leaving at X_d, m (settled formation)
     filter_s: float = 2.0  # s, low-pass on the criteria so that GPS noise does not reset a dwell
+    # Phase 2 brings every aircraft to one phase on the waiting circle: on one layer that is a
+    # collision. false: `go` leads from the Phase 1 splay straight to the formation (Phase 3).
+    synchronise: bool = True
+
+
+LATERAL_MODES = ("roll", "heading")
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,6 +240,11 @@ class AutopilotLink:
     deadband_alt: float = 0.5  # m
     max_commands_per_s: float = 15.0  # link budget for all three commands together
     telemetry_timeout: float = 2.0  # s without telemetry: stop commanding
+    # How the turn is asked: "roll" forces the bank with SET_ATTITUDE_TARGET (roll only; ArduPlane
+    # GUIDED keeps TECS on pitch and throttle, and falls back to loitering its guided point 3 s
+    # after the last one, so a dead companion leaves a circling aircraft); "heading" uses
+    # GUIDED_CHANGE_HEADING, a proportional-only heading hold that ArduPlane keeps forever.
+    lateral: str = "roll"
 
 
 @dataclass(frozen=True, slots=True)
@@ -435,7 +467,11 @@ def _build(doc: dict[str, Any]) -> Mission:
         if getattr(gains, g) <= 0:
             raise MissionError(f"gains.{g} = {getattr(gains, g)}: must be positive (Theorem 2.2)")
     safety = _dataclass(Safety, doc.get("safety", {}), "safety")
-    _positive(safety, "safety", ("radius", "gain", "min_separation"))
+    _positive(safety, "safety", ("radius", "gain", "min_separation", "vertical_margin"))
+    if safety.horizon_s < 0:
+        raise MissionError(f"safety.horizon_s = {safety.horizon_s}: must not be negative")
+    if safety.lone not in LONE_BEHAVIOURS:
+        raise MissionError(f"safety.lone = {safety.lone!r}: one of {', '.join(map(repr, LONE_BEHAVIOURS))}")
     if safety.min_separation >= safety.radius:
         raise MissionError(
             f"safety.min_separation = {safety.min_separation}: must be below safety.radius = "
@@ -444,22 +480,35 @@ def _build(doc: dict[str, Any]) -> Mission:
     _within(safety.radius, "safety.radius", 0.0, 500.0, "m")
     _within(safety.min_separation, "safety.min_separation", 2.0, 500.0, "m")  # below 2 m: a wingspan
     _within(safety.gain, "safety.gain", 0.0, MAX_GAIN, "")
+    _within(safety.vertical_margin, "safety.vertical_margin", 0.0, 500.0, "m")
+    _within(safety.horizon_s, "safety.horizon_s", 0.0, 60.0, "s")
     _check_separation(team, altitudes, formation, safety, waiting)
     transitions = _dataclass(Transitions, doc.get("transitions", {}), "transitions")
-    _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions)))
+    _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions) if f.name != "synchronise"))
+    if team.n > 1 and transitions.synchronise and altitudes.step < safety.vertical_margin:
+        raise MissionError(
+            f"altitudes.step = {altitudes.step:g}: below safety.vertical_margin = "
+            f"{safety.vertical_margin:g}, the aircraft share one layer, where Phase 2 (every "
+            "aircraft synchronised to one phase on the waiting circle) is a collision; set "
+            f"altitudes.step >= {safety.vertical_margin:g}, or transitions.synchronise = false "
+            "to go from the Phase 1 splay straight to the formation"
+        )
     # Tolerances wider than what they measure would make a criterion always true.
     _within(transitions.dwell_s, "transitions.dwell_s", 0.0, 600.0, "s")
     _within(transitions.filter_s, "transitions.filter_s", 0.1, 600.0, "s")  # 0.1 s: one tick
     _within(transitions.radius_tol, "transitions.radius_tol", 0.0, R0, "m (waiting.R0)")
-    _within(transitions.formation_tol, "transitions.formation_tol", 0.0,
-            max(Mission.formation_radius_of(formation.d0, team.n), 1.0), "m (the formation's radius)")
+    if team.n > 1:  # a team of one has no formation to be settled in
+        _within(transitions.formation_tol, "transitions.formation_tol", 0.0,
+                Mission.formation_radius_of(formation.d0, team.n), "m (the formation's radius)")
     _within(transitions.sync_spread_deg, "transitions.sync_spread_deg", 0.0, 180.0, "deg")
     _within(transitions.xd_tol_deg, "transitions.xd_tol_deg", 0.0, 180.0, "deg")
     # |p_1| from 0 to 1 alone spans K_1·N/2 of the potential (Eq. 1): an eps that wide accepts any pattern.
     _within(transitions.potential_eps, "transitions.potential_eps", 0.0, 0.5 * gains.K_pattern * team.n,
             "(half of K_pattern x N)")
     autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
-    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink)))
+    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink) if f.name != "lateral"))
+    if autopilot.lateral not in LATERAL_MODES:
+        raise MissionError(f"autopilot.lateral = {autopilot.lateral!r}: expected one of {', '.join(LATERAL_MODES)}")
     _within(autopilot.telemetry_timeout, "autopilot.telemetry_timeout", *TELEMETRY_TIMEOUT_RANGE, "s")
     _within(autopilot.tau_speed, "autopilot.tau_speed", 0.1, 60.0, "s")
     _within(autopilot.tau_course, "autopilot.tau_course", 0.1, 60.0, "s")
@@ -548,6 +597,10 @@ def _dataclass(cls: type, t: Any, where: str) -> Any:
             if not isinstance(v, bool):
                 raise MissionError(f"{where}.{k} = {v!r}: expected true or false")
             kwargs[k] = v
+        elif isinstance(default, str):
+            if not isinstance(v, str):
+                raise MissionError(f"{where}.{k} = {v!r}: expected a string")
+            kwargs[k] = v
         elif k == "constraint_bearing_deg" and v is False:
             kwargs[k] = None  # `false` disables the phase constraint
         else:
@@ -578,14 +631,13 @@ def _check_separation(team: Team, altitudes: Altitudes, formation: Formation, sa
                       waiting: Waiting) -> None:
     """Neighbours on layers too close to separate them vertically must be apart horizontally.
 
-    With the layers less than the vertical margin apart (``safety.vertical_margin`` when the
-    mission has one, else ``min_separation``), only the formation's spacing d0 separates
+    With the layers less than ``safety.vertical_margin`` apart, only the formation's spacing d0 separates
     polygon neighbours: it must be at least twice ``min_separation`` (the anti-collision
     potential then never has to hold them off each other for the formation to be met).
     """
     if team.n < 2:
         return
-    margin = float(getattr(safety, "vertical_margin", safety.min_separation))
+    margin = safety.vertical_margin
     if altitudes.step < margin:
         if formation.d0 < 2 * safety.min_separation:
             raise MissionError(

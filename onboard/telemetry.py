@@ -39,6 +39,7 @@ from onboard.mission import Envelope, Origin
 from onboard.wind import wind_from_meteo
 
 GPS_FIX_3D = 3
+NO_ORIGIN_DEG = 0.01  # |lat| and |lon| below this: the estimator's offsets from (0, 0), not a place
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
@@ -89,6 +90,10 @@ class _Sample:
     alt_rel: float
 
 
+def _no_origin(s: _Sample) -> bool:
+    return abs(s.lat) < NO_ORIGIN_DEG and abs(s.lon) < NO_ORIGIN_DEG
+
+
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
@@ -117,9 +122,11 @@ class TelemetryFusion:
         self.fix_type: int | None = None
         self.airspeed: float | None = None
         self.yaw: float | None = None  # rad clockwise from north, ATTITUDE
+        self.roll: float | None = None  # rad, right wing down positive, ATTITUDE
         self.wind: tuple[float, float] | None = None  # (east, north) m/s the air moves, ArduPilot's WIND
         self.landed_state: int | None = None
         self.alt_rel: float | None = None
+        self.home_amsl: float | None = None  # m, HOME_POSITION.altitude
         self.unix_minus_boot: float | None = None  # s, from SYSTEM_TIME
         self.last_rx_wall: float | None = None
         self.received = 0
@@ -167,17 +174,27 @@ class TelemetryFusion:
             else:
                 self._reject("airspeed")
         elif mtype == "ATTITUDE":
-            yaw = float(msg.yaw)
+            yaw, roll = float(msg.yaw), float(msg.roll)
             if _finite(yaw) and abs(yaw) <= 2 * math.pi + 1e-3:
                 self.yaw = yaw
             else:
                 self._reject("yaw")
+            if _finite(roll) and abs(roll) <= math.pi + 1e-3:
+                self.roll = roll
+            else:
+                self._reject("roll")
         elif mtype == "WIND":  # ArduPilot's own estimate, direction the wind comes *from*
             speed, direction = float(msg.speed), float(msg.direction)
             if _finite(speed, direction) and 0.0 <= speed <= self.max_speed and abs(direction) <= 720.0:
                 self.wind = wind_from_meteo(speed, direction)
             else:
                 self._reject("wind")
+        elif mtype == "HOME_POSITION":
+            alt = msg.altitude * 1e-3  # int32 mm: INT32_MAX is 2147 km, outside ALT_RANGE
+            if ALT_RANGE[0] <= alt - self.origin.alt <= ALT_RANGE[1]:
+                self.home_amsl = alt
+            else:
+                self._reject("home")
         elif mtype == "EXTENDED_SYS_STATE":
             self.landed_state = int(msg.landed_state)
         return False
@@ -196,7 +213,8 @@ class TelemetryFusion:
         sane = (abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000
                 and INT32_MAX not in (abs(lat_e7), abs(lon_e7), abs(alt_mm), abs(rel_mm)))
         alt, alt_rel = alt_mm * 1e-3, rel_mm * 1e-3
-        no_origin = lat_e7 == 0 and lon_e7 == 0  # ArduPlane before its EKF origin: alt is 0 AMSL
+        # ArduPlane before its EKF origin: about (0, 0) and alt about 0 AMSL, not a place to check.
+        no_origin = abs(lat_e7) < NO_ORIGIN_DEG * 1e7 and abs(lon_e7) < NO_ORIGIN_DEG * 1e7
         if sane and not no_origin and not (ALT_RANGE[0] <= alt - self.origin.alt <= ALT_RANGE[1]
                                            and ALT_RANGE[0] <= alt_rel <= ALT_RANGE[1]):
             sane = False
@@ -254,8 +272,8 @@ class TelemetryFusion:
         dt = (b.boot_ms - a.boot_ms) * 1e-3
         if dt <= 0 or dt > MAX_SPEEDUP * max(b.wall - a.wall, 0.0) + CLOCK_TOL:
             return False
-        if (a.lat, a.lon) == (0.0, 0.0) or (b.lat, b.lon) == (0.0, 0.0):
-            return True  # no origin yet (ArduPlane's 0/0): nothing to compare
+        if _no_origin(a) or _no_origin(b):
+            return True  # no origin yet (ArduPlane's about 0/0): nothing to compare
         e, n, u = self.origin.to_enu(b.lat, b.lon, b.alt)
         e0, n0, u0 = self.origin.to_enu(a.lat, a.lon, a.alt)
         return (math.hypot(e - e0, n - n0) <= self.max_speed * dt + JUMP_MARGIN
@@ -328,9 +346,10 @@ class TelemetryFusion:
         return self.unix_minus_boot + self.position.time_boot_ms * 1e-3
 
     def position_valid(self) -> bool:
-        """ArduPlane reports lat/lon 0 until its estimator has an origin; a lost fix is invalid."""
+        """ArduPlane reports lat/lon about 0 until its estimator has an origin (metres from
+        (0, 0): 2554e-7 deg was seen); a lost fix is invalid."""
         p = self.position
-        if p is None or not p.valid or (p.lat == 0.0 and p.lon == 0.0):
+        if p is None or not p.valid or (abs(p.lat) < NO_ORIGIN_DEG and abs(p.lon) < NO_ORIGIN_DEG):
             return False
         return self.fix_type is None or self.fix_type >= GPS_FIX_3D
 
@@ -350,5 +369,5 @@ class TelemetryFusion:
             t=self.time(), pos=pos, vel=(p.ve, p.vn, -p.vd),
             airspeed=self.airspeed if self.airspeed is not None else speed,
             mode=self.mode, armed=self.armed, position_valid=valid, flying=self.flying(),
-            heading=self.yaw, wind=self.wind,
+            heading=self.yaw, wind=self.wind, roll=self.roll,
         )

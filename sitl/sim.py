@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from onboard.core import AgentCore, OwnState, Tick
+from onboard.core import AgentCore, AttitudeTarget, OwnState, Tick
 from onboard.mission import Mission, Team
 from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from sitl.autopilot import Autopilot
@@ -38,6 +38,7 @@ class SimConfig:
     abort_in_phase: int | None = None  # the operator aborts once, 10 s after the team entered this phase
     max_time: float = 1500.0
     tail_s: float = 10.0  # flown after the route is complete
+    hold_s: float = 120.0  # flown with every live agent alone and holding (safety.lone = "hold")
 
 
 @dataclass(eq=False)
@@ -137,6 +138,7 @@ class Simulation:
         cfg = self.cfg
         steps = int(cfg.max_time / TICK)
         done_at: float | None = None
+        held_at: float | None = None
         for i in range(1, steps + 1):
             now = i * TICK
             for a in self.agents:
@@ -170,6 +172,9 @@ class Simulation:
                 a.pending_cmd = None
                 a.last = tick
                 for act in tick.actions:
+                    if isinstance(act, AttitudeTarget):
+                        a.ap.force_roll(act.roll)
+                        continue
                     res = a.ap.handle_command(act.command, act.params, is_int=act.is_int, frame=act.frame, now=now)
                     if res != 0:
                         self.record.count(f"nack_{act.command}_{res}")
@@ -184,7 +189,15 @@ class Simulation:
                 done_at = done_at if done_at is not None else now
                 if now - done_at >= cfg.tail_s:
                     break
-        self.record.finish(now, completed=done_at is not None)
+            # A lone survivor that holds has ended the mission its own way: until an operator
+            # acts it circles for ever, so a while of it is the whole story.
+            if live and all(a.last and a.last.decision.setting.holding for a in live):
+                held_at = held_at if held_at is not None else now
+                if now - held_at >= cfg.hold_s:
+                    break
+            else:
+                held_at = None
+        self.record.finish(now, completed=done_at is not None, held=held_at is not None)
         return self.record
 
     def _own(self, a: _Agent, now: float) -> OwnState:
@@ -205,6 +218,7 @@ class Simulation:
         return OwnState(
             t=now, pos=pos, vel=(ve, vn, vu), airspeed=st.airspeed, mode=int(ap.mode), armed=ap.armed,
             position_valid=valid, flying=not st.on_ground, heading=st.heading,  # ATTITUDE.yaw
+            roll=st.bank,
         )
 
     def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick, alive: list[_Agent]) -> None:

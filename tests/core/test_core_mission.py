@@ -218,6 +218,7 @@ def test_mission_error_is_a_value_error():
 FUZZED = [
     # one altitude layer, formation neighbours 1 m apart with an 8 m safety distance
     ({"altitudes__step": 0.0, "formation__d0": 1.0, "safety__min_separation": 8.0}, "formation.d0"),
+    ({"altitudes__step": 0.0, "formation__d0": 15.9, "transitions__synchronise": False}, "formation.d0"),
     ({"altitudes__step": 5.0, "formation__d0": 10.0}, "formation.d0"),  # 5 m layers < 8 m, d0 < 16
     ({"altitudes__base": 0.5}, "altitudes.base"),
     ({"altitudes__base": 9.9}, "altitudes.base"),
@@ -241,6 +242,8 @@ FUZZED = [
     ({"gains__K_r": 10001.0}, "gains.K_r"),
     ({"safety__gain": 1e9}, "safety.gain"),
     ({"safety__radius": 1e6}, "safety.radius"),
+    ({"safety__horizon_s": 1e9}, "safety.horizon_s"),
+    ({"safety__vertical_margin": 1e9}, "safety.vertical_margin"),
     ({"waiting__R0": 1e6}, "waiting.R0"),
     ({"formation__d0": 1e6}, "formation.d0"),
     ({"route__acceptance_radius": 1e6}, "route.acceptance_radius"),
@@ -290,7 +293,8 @@ def test_the_limits_themselves_are_flyable():
     assert loads(variant(altitudes__base=10.0)).altitudes.base == 10.0
     assert loads(variant(autopilot__telemetry_timeout=10.0, peers__timeout=30.0)).peers.timeout == 30.0
     assert loads(variant(autopilot__telemetry_timeout=0.2, peers__timeout=0.2)).autopilot.telemetry_timeout == 0.2
-    m = loads(variant(altitudes__step=0.0, formation__d0=16.0))  # one layer: d0 = 2 x min_separation
+    # one layer (no Phase 2 there): d0 = 2 x min_separation is the least
+    m = loads(variant(altitudes__step=0.0, formation__d0=16.0, transitions__synchronise=False))
     assert m.formation.d0 == 16.0 and m.altitudes.step == 0.0
     assert loads(variant(route__waypoints=[{"east": 49_000.0, "north": 0.0}])).route.waypoints[0].east == 49_000.0
     assert loads(variant(gains__K_thetadot=1e4)).gains.K_thetadot == 1e4

@@ -371,8 +371,26 @@ def test_non_finite_commands_are_refused_counted_and_logged_once(bad: float, cap
             for c in (speed, heading, reposition, far):
                 assert link.send_command(1, c) is False
         assert not link.set_param(1, "TKOFF_ALT", bad)
+        assert not link.send_roll(1, bad)
     assert link.conn.data == b""  # not a byte
-    assert link.sent == 0 and sum(link.refused.values()) == 21 and len(link.refused) == 5
-    assert len(caplog.records) == 5  # once per reason
+    assert link.sent == 0 and sum(link.refused.values()) == 22 and len(link.refused) == 6
+    assert len(caplog.records) == 6  # once per reason
     assert link.send_command(1, MavCommand(43000, (0.0, 15.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
     assert link.sent == 1 and len(link.conn.data) > 0
+
+
+def test_impossible_roll_and_home_are_refused() -> None:
+    f = flying_fusion()
+    f.feed(_from(mav.MAVLink_attitude_message(10_050, 0.3, 0.0, 0.5, 0, 0, 0)), 0.1)
+    f.feed(_from(mav.MAVLink_attitude_message(10_100, float("nan"), 0.0, 0.5, 0, 0, 0)), 0.1)
+    f.feed(_from(mav.MAVLink_attitude_message(10_150, 4.0, 0.0, 0.5, 0, 0, 0)), 0.1)
+    assert f.rejected == {"roll": 2} and f.own_state().roll == pytest.approx(0.3)
+
+    def home(alt_mm: int):
+        return _from(mav.MAVLink_home_position_message(round(LAT0 * 1e7), round(LON0 * 1e7), alt_mm, 0, 0, 0,
+                                                       (1, 0, 0, 0), 0, 0, 0))
+
+    f.feed(home(150_500), 0.2)
+    f.feed(home(2**31 - 1), 0.2)
+    f.feed(home(-2**31), 0.2)
+    assert f.home_amsl == pytest.approx(150.5) and f.rejected == {"roll": 2, "home": 2}
