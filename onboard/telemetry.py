@@ -55,7 +55,7 @@ CONFIRM_S = 1.0  # s of agreeing samples before a jumped position (or a rebooted
 HOLD_S = 1.0  # s: a velocity older than this is not held in place of a refused one
 CLOCK_TOL = 2.0  # s a SYSTEM_TIME may disagree with the time_boot_ms progress
 CLOCK_CONFIRM_S = 3.0  # s of agreeing SYSTEM_TIMEs before the clock is re-based
-CLOCK_SLEW = 0.02  # s the offset follows a SYSTEM_TIME inside CLOCK_TOL, per message
+CLOCK_SLEW = 0.05  # s the offset may move back per SYSTEM_TIME inside CLOCK_TOL
 MAX_SPEEDUP = 100.0  # the autopilot's clock runs at most this fast against the wall (SITL)
 REBOOT_BACK_MS = 2000  # time_boot_ms back by more than this: a reboot, not a reordered sample
 MAX_UNIX = 4.2e9  # s, year 2103: beyond, SYSTEM_TIME is a sentinel, not a time
@@ -308,10 +308,10 @@ class TelemetryFusion:
             self.unix_minus_boot = offset
             return
         if abs(offset - self.unix_minus_boot) <= CLOCK_TOL:
-            # Follow the autopilot's drift by slewing: at most CLOCK_SLEW per message, far less
-            # than the 0.1 s between two positions, so the time still only moves forward.
-            step = offset - self.unix_minus_boot
-            self.unix_minus_boot += max(-CLOCK_SLEW, min(CLOCK_SLEW, step))
+            # Follow the autopilot: forward at once (peers judge our states' age by this clock),
+            # back by at most CLOCK_SLEW per message, less than the 0.1 s between two positions,
+            # so that the time never goes back.
+            self.unix_minus_boot += max(offset - self.unix_minus_boot, -CLOCK_SLEW)
             self._clock_candidate = []
             return
         self._reject("system_time")

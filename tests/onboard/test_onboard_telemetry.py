@@ -303,9 +303,12 @@ def test_system_time_drift_is_slewed_never_stepped_back() -> None:
             if f.feed(position(boot + 100 * j, lat, lon, ALT0), (boot + 100 * j) / 1000):
                 times.append(f.time())
     steps = [b - a for a, b in itertools.pairwise(times)]
-    assert min(steps) == pytest.approx(0.08, abs=1e-5) and max(steps) == pytest.approx(0.1, abs=1e-5)
+    assert min(steps) == pytest.approx(0.05, abs=1e-5) and max(steps) == pytest.approx(0.1, abs=1e-5)
     assert f.clock_rebases == 0 and "system_time" not in f.rejected
-    assert f.unix_minus_boot == pytest.approx(UNIX0 - 0.6, abs=1e-5)  # 30 x 20 ms of the 1.5 s
+    assert f.unix_minus_boot == pytest.approx(UNIX0 - 1.5, abs=1e-5)  # 30 x 50 ms: all of it
+    # Ahead by 1.5 s: taken at once (the time only moves forward).
+    f.feed(_from(mav.MAVLink_system_time_message(int((UNIX0 + 41.0) * 1e6), 41_000)), 41.0)
+    assert f.unix_minus_boot == pytest.approx(UNIX0, abs=1e-5) and f.clock_rebases == 0
 
 
 def test_fuzzed_telemetry_never_raises_nor_gives_a_non_finite_state() -> None:
