@@ -265,9 +265,13 @@ class WindSettings:
 
 @dataclass(frozen=True, slots=True)
 class PeerSettings:
-    """The peer link: when a silent peer is gone (states go out at every tick)."""
+    """The peer link: when a silent peer is gone (states go out at every tick), and how far a
+    peer's clock may be from ours (s): refused beyond ``max_clock_offset``, a warning beyond
+    ``warn_clock_offset``; within, each peer's offset is estimated and its states aged on it."""
 
     timeout: float = 1.0
+    max_clock_offset: float = 10.0
+    warn_clock_offset: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -522,6 +526,13 @@ def _build(doc: dict[str, Any]) -> Mission:
             raise MissionError(f"peers.{k} = {peers_t[k]!r}: {REMOVED_KEYS[f'peers.{k}']}; delete the key")
     peers = _dataclass(PeerSettings, peers_t, "peers")
     _within(peers.timeout, "peers.timeout", *PEER_TIMEOUT_RANGE, "s")
+    _positive(peers, "peers", ("max_clock_offset", "warn_clock_offset"))
+    if peers.warn_clock_offset > peers.max_clock_offset:
+        raise MissionError(
+            f"peers.warn_clock_offset = {peers.warn_clock_offset}: must not exceed "
+            f"peers.max_clock_offset = {peers.max_clock_offset}"
+        )
+    _within(peers.max_clock_offset, "peers.max_clock_offset", 0.0, 300.0, "s")
     if peers.timeout > 5.0:
         log.warning("peers.timeout = %g s: a lost peer's last state is flown around for that long", peers.timeout)
     if autopilot.telemetry_timeout > 5.0:

@@ -22,7 +22,7 @@ from typing import Any, Final
 
 from . import keyspace
 from .errors import CodecError
-from .freshness import FreshnessConfig, Receiver
+from .freshness import ClockConfig, FreshnessConfig, Receiver
 from .messages import Ack, AckResult, AgentState, CommandCode, OperatorCommand
 from .signing import KeyLike, as_signer
 from .zconfig import undeclare_all
@@ -69,7 +69,11 @@ class Commander:
         self._session = session
         self._signer = as_signer(key)
         self._clock = clock
-        self._rx = Receiver(self._signer, freshness=freshness)
+        # The agents' clocks differ: acks are judged on each one's; a caller who widened the
+        # window (to take whatever it hears) must not be narrowed by the offset limit.
+        fc = freshness or FreshnessConfig()
+        limit = max(ClockConfig.max_offset_ms, fc.stale_ms, fc.future_ms)
+        self._rx = Receiver(self._signer, freshness=freshness, clocks=ClockConfig(max_offset_ms=limit))
         self._cond = threading.Condition()
         self._states: dict[int, AgentState] = {}
         self._acks: dict[int, Ack] = {}
