@@ -276,8 +276,11 @@ class TelemetryFusion:
             return True  # no origin yet (ArduPlane's about 0/0): nothing to compare
         e, n, u = self.origin.to_enu(b.lat, b.lon, b.alt)
         e0, n0, u0 = self.origin.to_enu(a.lat, a.lon, a.alt)
-        return (math.hypot(e - e0, n - n0) <= self.max_speed * dt + JUMP_MARGIN
-                and abs(u - u0) <= self.max_vertical * dt + JUMP_MARGIN)
+        if math.hypot(e - e0, n - n0) > self.max_speed * dt + JUMP_MARGIN:
+            return False
+        # ArduPlane SITL at boot: lat/lon already home, alt and relative_alt still 0 for ~0.1 s.
+        no_alt = any(abs(x.alt) < 1.0 and abs(x.alt_rel) < 1.0 for x in (a, b))
+        return no_alt or abs(u - u0) <= self.max_vertical * dt + JUMP_MARGIN
 
     def _invalid_tick(self, boot_ms: int, wall: float) -> bool:
         """A refused position: no tick, unless none has been believed for HOLD_S.

@@ -397,3 +397,16 @@ def test_impossible_roll_and_home_are_refused() -> None:
     f.feed(home(2**31 - 1), 0.2)
     f.feed(home(-2**31), 0.2)
     assert f.home_amsl == pytest.approx(150.5) and f.rejected == {"roll": 2, "home": 2}
+
+
+def test_arduplane_boot_altitude_of_zero_is_not_a_jump() -> None:
+    # ArduPlane SITL's first positions (seen in its tlog): lat/lon already home, alt and
+    # relative_alt about 0 for 0.1 s, then 150 m AMSL. Not a 150 m climb in 0.1 s.
+    f = TelemetryFusion(ORIGIN)
+    f.feed(heartbeat(), 0.0)
+    f.feed(system_time(9_000), 0.0)
+    boot = position(10_044, 43.5627099, 1.4795049, 150.0)
+    boot.alt, boot.relative_alt = -50, -59
+    assert f.feed(boot, 10.04)
+    assert f.feed(position(10_145, 43.5627099, 1.4795049, 150.09), 10.15)
+    assert f.rejected == {} and f.position.alt == pytest.approx(150.09)
