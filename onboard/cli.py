@@ -3,8 +3,9 @@
 Everything the operator can get wrong (mission file, URL, key, Zenoh config, sysid) is
 checked before a byte goes to the autopilot, and refused with one line naming the problem
 (exit status 2). The daemon opens Zenoh only once it has heard its autopilot, so a Zenoh config
-file is tried here first (:func:`protocol.zconfig.preflight`: a session opened and closed):
-a bad endpoint or a taken port must not surface after HEARTBEATs and PARAM_SETs went out.
+file is checked here first (:func:`protocol.zconfig.preflight`: parsed, its endpoints and
+listening ports checked, a session opened and closed on an ephemeral loopback port): a bad
+endpoint or a taken port must not surface after HEARTBEATs and PARAM_SETs went out.
 """
 
 from __future__ import annotations

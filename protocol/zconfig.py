@@ -144,19 +144,84 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         raise LinkError(f"cannot open zenoh session: {zenoh_error_text(e)}") from None
 
 
-def preflight(settings: ZenohSettings) -> None:
-    """Open and close a session with ``settings``: what a daemon checks before its first byte.
+_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock"})
+_IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 
-    Parsing is not enough: a bad endpoint (``tcp/host:notaport``, an unknown protocol) or a
-    listening port already taken only fails when the session opens. A program that talks to
-    something else first (the autopilot) calls this before, so that a bad Zenoh config is
-    refused before anything was sent. :class:`LinkError` (one line) if it cannot open.
+
+def preflight(settings: ZenohSettings) -> None:
+    """Check ``settings`` as far as can be done without being seen on the network.
+
+    What a program that talks to something else first (the autopilot) calls, so that a bad
+    Zenoh config is refused before anything was sent: the JSON5 and its values (parsed), every
+    endpoint (a protocol Zenoh has, an IP endpoint's port in 0..65535), each TCP listening
+    port free (bound and released, never listened on), and a session opened and closed on the
+    configuration with its endpoints replaced by an ephemeral loopback listener. Opening the
+    real endpoints would not do: peers and ground stations connect to the pre-flight session
+    as if it were the daemon, and lose it a moment later. :class:`LinkError` (one line).
     """
-    session = open_session(settings)
+    import zenoh
+
+    conf = make_config(settings)
+    try:
+        mode = json.loads(conf.get_json("mode"))
+        listen = _endpoints(json.loads(conf.get_json("listen/endpoints")), mode)
+        connect = _endpoints(json.loads(conf.get_json("connect/endpoints")), mode)
+    except Exception as e:
+        raise LinkError(f"invalid zenoh configuration: {zenoh_error_text(e)}") from None
+    for ep in connect:
+        _check_endpoint(ep, listening=False)
+    for ep in listen:
+        _check_endpoint(ep, listening=True)
+    try:
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+        conf.insert_json5("connect/endpoints", "[]")
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        session = zenoh.open(conf)
+    except Exception as e:
+        raise LinkError(f"cannot open zenoh session: {zenoh_error_text(e)}") from None
     try:
         session.close()
     except Exception as e:  # nothing was declared; a failing close changes nothing
         log.debug("preflight close: %s", e)
+
+
+def _endpoints(value: object, mode: str) -> list[str]:
+    """A config's endpoint list: a list, or a per-mode table {router: [...], peer: [...]}."""
+    if isinstance(value, dict):
+        value = value.get(mode, [])
+    return [str(v) for v in value] if isinstance(value, list) else []
+
+
+def _check_endpoint(ep: str, *, listening: bool) -> None:
+    """LinkError naming ``ep`` if Zenoh would refuse it, or (listening) its TCP port is taken."""
+    import socket
+
+    locator = ep.split("#", 1)[0].split("?", 1)[0]
+    proto, sep, address = locator.partition("/")
+    if not sep or proto not in _PROTOCOLS:
+        raise LinkError(f"endpoint {ep!r}: unknown protocol {proto!r} (tcp, udp, tls, quic, ws, ...)")
+    if proto not in _IP_PROTOCOLS:
+        return
+    host, colon, port_text = address.rpartition(":")
+    if not colon or not host or not (port_text.isascii() and port_text.isdigit()) or int(port_text) > 65535:
+        raise LinkError(f"endpoint {ep!r}: invalid port {port_text!r} (0..65535)")
+    if not listening or proto not in ("tcp", "tls", "ws") or int(port_text) == 0:
+        return
+    host = host.strip("[]")
+    try:
+        infos = socket.getaddrinfo(host, int(port_text), type=socket.SOCK_STREAM)
+    except OSError as e:
+        raise LinkError(f"endpoint {ep!r}: {e.strerror or e}") from None
+    family, kind, _, _, addr = infos[0]
+    with socket.socket(family, kind) as probe:
+        # Bound, never listened on: nobody can connect to it in the meantime.
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(addr)
+        except OSError as e:
+            raise LinkError(f"endpoint {ep!r}: {e.strerror or e}") from None
 
 
 def loopback_config_text(

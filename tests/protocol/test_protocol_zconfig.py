@@ -64,6 +64,8 @@ def test_bad_configs(tmp_path: Path) -> None:
     ("{ foo: 1 }", ("unknown field `foo`",)),
     ('{ listen: { endpoints: ["tcp/127.0.0.1:notaport"] } }', ("invalid port",)),
     ('{ connect: { endpoints: ["bogus/1.2.3.4:7447"] } }', ("bogus",)),
+    ('{ connect: { endpoints: ["tcp/127.0.0.1:99999"] } }', ("invalid port",)),
+    ('{ listen: { endpoints: ["tcp/no-such-host.invalid:7447"] } }', ("no-such-host",)),
 ])
 def test_zenoh_errors_are_one_line_without_rust_paths(tmp_path: Path, text: str, words: tuple[str, ...]) -> None:
     from protocol.zconfig import preflight
@@ -77,6 +79,25 @@ def test_zenoh_errors_are_one_line_without_rust_paths(tmp_path: Path, text: str,
     for w in words:
         assert w in msg, msg
     assert info.value.__cause__ is None  # nothing for a traceback to show
+
+
+def test_preflight_is_not_seen_on_the_network(tmp_path: Path) -> None:
+    # A peer that would connect to the daemon's endpoint finds nobody there during the pre-flight.
+    import socket
+
+    from protocol.zconfig import loopback_config_text, preflight
+    from sitl.ports import free_ports
+
+    port, other = free_ports(2)
+    f = tmp_path / "z.json5"
+    with socket.socket() as peer:  # the endpoint we are told to connect to: it must not be dialled
+        peer.bind(("127.0.0.1", other))
+        peer.listen()
+        peer.settimeout(0.5)
+        f.write_text(loopback_config_text([f"tcp/127.0.0.1:{port}"], [f"tcp/127.0.0.1:{other}"]))
+        preflight(ZenohSettings(config_file=str(f)))
+        with pytest.raises(TimeoutError):
+            peer.accept()
 
 
 def test_preflight_finds_a_taken_port_and_leaves_a_free_one_free(tmp_path: Path) -> None:
