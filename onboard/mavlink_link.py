@@ -78,6 +78,20 @@ def check_url(url: str) -> str:
     return u
 
 
+def _refusal(cmd: MavCommand) -> str | None:
+    """Why ``cmd`` must not leave (its command and the first bad parameter), or None."""
+    for i, x in enumerate(cmd.params):
+        try:
+            v = float(x)
+        except (TypeError, ValueError):
+            return f"MAV_CMD {cmd.command} param {i + 1} not a number"
+        if not math.isfinite(v):
+            return f"MAV_CMD {cmd.command} param {i + 1} {v}"
+        if cmd.is_int and i in (4, 5) and not abs(v) <= 214.7483647:  # int32 degrees * 1e7
+            return f"MAV_CMD {cmd.command} param {i + 1} out of range"
+    return None
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     url: str
@@ -95,6 +109,7 @@ class MavlinkLink:
         self.conn: Any | None = None
         self.sent = 0
         self.send_errors = 0
+        self.refused: dict[str, int] = {}  # commands never sent, by reason ("MAV_CMD 43000 param 1 nan")
 
     def connect(self, deadline: float) -> None:
         """Open the connection, retrying a refused TCP connect until ``deadline`` (monotonic)."""
@@ -135,10 +150,26 @@ class MavlinkLink:
             self.send_errors += 1
             return False
 
+    def _refuse(self, reason: str) -> bool:
+        """Count a message that must not leave; log the first of each reason. Always False."""
+        n = self.refused.get(reason, 0)
+        self.refused[reason] = n + 1
+        if n == 0:
+            log.error("not sending %s; counted, further ones not logged", reason)
+        return False
+
     def send_command(self, target: int, cmd: MavCommand) -> bool:
-        """Put one core command on the link (COMMAND_INT with its frame, or COMMAND_LONG)."""
+        """Put one core command on the link (COMMAND_INT with its frame, or COMMAND_LONG).
+
+        A command with a parameter that is not a finite number, or whose COMMAND_INT x/y do not
+        fit in int32, is refused (False), counted in :attr:`refused` and logged once per reason:
+        an autopilot may take a NaN speed or heading literally.
+        """
         assert self.conn is not None
         p = cmd.params
+        reason = _refusal(cmd)
+        if reason is not None:
+            return self._refuse(reason)
         if cmd.is_int:
             # COMMAND_INT carries x/y as degrees * 1e7 and z as a float.
             return self._guard(
@@ -159,8 +190,7 @@ class MavlinkLink:
         """
         assert self.conn is not None
         if not math.isfinite(roll):
-            self.send_errors += 1
-            return False
+            return self._refuse(f"SET_ATTITUDE_TARGET roll {roll}")
         q = [math.cos(roll / 2.0), math.sin(roll / 2.0), 0.0, 0.0]
         return self._guard(
             self.conn.mav.set_attitude_target_send, 0, target, COMP_AUTOPILOT, ROLL_ONLY_MASK, q, 0.0, 0.0, 0.0, 0.0,
@@ -175,8 +205,13 @@ class MavlinkLink:
         )
 
     def set_param(self, target: int, name: str, value: float) -> bool:
-        """PARAM_SET (REAL32); the autopilot answers with PARAM_VALUE, which the caller waits for."""
+        """PARAM_SET (REAL32); the autopilot answers with PARAM_VALUE, which the caller waits for.
+
+        A non-finite value is refused (False, counted in :attr:`refused`), like a command's.
+        """
         assert self.conn is not None
+        if not math.isfinite(value):
+            return self._refuse(f"PARAM_SET {name} {value}")
         return self._guard(
             self.conn.mav.param_set_send, target, COMP_AUTOPILOT, name.encode(), float(value),
             mavutil.mavlink.MAV_PARAM_TYPE_REAL32,
