@@ -90,7 +90,10 @@ def test_command_in_wind_is_about_the_air_velocity(ax, ay, heading, airspeed, wi
     assert cmd.airspeed == pytest.approx(ref.airspeed, abs=1e-9)
     assert cmd.course_deg == pytest.approx(ref.course_deg, abs=1e-9)
     a_t = ax * math.sin(heading) + ay * math.cos(heading)
-    assert cmd.airspeed == pytest.approx(min(max(airspeed + a_t * link.tau_speed, 10.0), 22.0), abs=1e-9)
+    a_n = math.sin(heading) * ay - math.cos(heading) * ax  # left of the heading
+    # Beyond the bank limit the turn is had by flying slower (commands.acceleration_to_command).
+    cap = airspeed * env.max_lateral_accel / abs(a_n) if abs(a_n) > env.max_lateral_accel else math.inf
+    assert cmd.airspeed == pytest.approx(min(max(min(airspeed + a_t * link.tau_speed, cap), 10.0), 22.0), abs=1e-9)
     assert guided_command("course", cmd).params[0] == 1.0  # GUIDED_CHANGE_HEADING type 1: heading
     assert guided_command("course", ref).params[0] == 0.0  # type 0: course over ground
 
