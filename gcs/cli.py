@@ -43,7 +43,7 @@ SETTLE_S: Final[float] = 0.5  # listen at least this long: links to the agents c
 
 EXIT_OK, EXIT_NONE_HEARD, EXIT_USAGE, EXIT_NOT_READY, EXIT_NOT_ACKED = 0, 1, 2, 3, 4
 
-#: ArduPlane custom_mode numbers (DESIGN.md, "The aircraft interface").
+#: ArduPlane custom_mode numbers (docs/design.md, "The aircraft interface: ArduPlane GUIDED").
 MODES: Final[dict[int, str]] = {
     0: "MANUAL", 1: "CIRCLE", 5: "FBWA", 10: "AUTO", 11: "RTL", 12: "LOITER", 13: "TAKEOFF", 15: "GUIDED",
 }  # fmt: skip

@@ -1,4 +1,4 @@
-"""``vl-gcs report DIR``: the flight report of a run directory (formats in DESIGN.md).
+"""``vl-gcs report DIR``: the flight report of a run directory (formats in docs/design.md).
 
 Reads ``report.json``, ``truth.csv`` and ``ticks.csv`` as written by ``vl-sitl sim`` or
 ``vl-sitl demo``, writes the paper's Fig. 6-8 (``trajectories.png``, ``distance_to_vl.png``,

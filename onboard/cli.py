@@ -109,6 +109,10 @@ def main(args: argparse.Namespace) -> int:
     except (LinkError, ProtocolError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1
+    except Exception as e:  # the daemon has logged it and left the aircraft in LOITER
+        print(f"{prog}: stopped on an internal error ({type(e).__name__}: {e}); the aircraft was handed to "
+              "LOITER; the log has the details", file=sys.stderr)
+        return 3
 
 
 def run(argv: list[str] | None = None) -> None:

@@ -29,7 +29,7 @@ from onboard.phases import (
 )
 from onboard.wind import WindEstimator, ground_speed
 
-# MAVLink numbers the core speaks (ArduPlane's; see DESIGN.md).
+# MAVLink numbers the core speaks (ArduPlane's; see docs/design.md).
 CMD_DO_SET_MODE = 176
 CMD_DO_REPOSITION = 192
 CMD_COMPONENT_ARM_DISARM = 400
@@ -326,6 +326,6 @@ def guided_command(kind: str, cmd: GuidedCommand) -> MavCommand:
         kind_p1 = 1.0 if cmd.heading else 0.0  # 1 = the airframe's heading, 0 = course over ground
         return MavCommand(CMD_GUIDED_CHANGE_HEADING,
                           (kind_p1, cmd.course_deg % 360.0, cmd.lateral_accel, 0, 0, 0, 0))
-    # DESIGN.md: a nonzero rate only creeps on ArduPlane; 0 climbs at the TECS limit.
+    # docs/design.md: a nonzero rate only creeps on ArduPlane; 0 climbs at the TECS limit.
     return MavCommand(CMD_GUIDED_CHANGE_ALTITUDE, (0.0, 0.0, 0.0, 0, 0, 0, cmd.altitude),
                       is_int=True, frame=FRAME_GLOBAL_INT)

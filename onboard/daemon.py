@@ -293,8 +293,20 @@ class Daemon:
                         self.stats.latency_ms.append((time.perf_counter() - t0) * 1e3)
                 self._housekeeping(wall)
             self._shutdown()
+        except Exception:
+            # Whatever broke, the aircraft is not left on our last setpoints: LOITER first
+            # (the forced roll would lapse in 3 s anyway), then the error to the operator.
+            log.exception("sysid %s: the daemon failed; handing the aircraft to LOITER", self.sysid)
+            try:
+                self._shutdown()
+            except Exception as e:  # the link itself may be what failed
+                log.error("sysid %s: LOITER could not be sent: %s", self.sysid, e)
+            raise
         finally:
-            self._close()
+            try:
+                self._close()
+            except Exception as e:  # a full disk in the summary must not hide the first error
+                log.error("sysid %s: closing: %s", self.sysid, e)
         return 0
 
     def _handle(self, msg: Any, wall: float) -> bool:
@@ -361,7 +373,11 @@ class Daemon:
             self._event(EventCode.WARNING if alone else EventCode.INFO,
                         "alone: flying as a team of one" if alone else "peers back")
         if self._tick_writer is not None:
-            self._tick_writer.writerow(tick_row(now, self.sysid, own, tick))
+            try:
+                self._tick_writer.writerow(tick_row(now, self.sysid, own, tick))
+            except OSError as e:  # a full disk degrades the log, never the flight
+                log.error("sysid %s: tick log stopped: %s", self.sysid, e)
+                self._tick_writer = None
         if now - self._last_hb_t >= self.cfg.heartbeat_s:
             self._last_hb_t, self._last_hb_wall = now, wall
             self.link.heartbeat()
@@ -460,8 +476,12 @@ class Daemon:
         t = self.fusion.time() if self.fusion.ready else time.time()
         (log.warning if code == EventCode.WARNING else log.info)("sysid %s: %s", self.sysid, text)
         if self._event_file is not None:
-            self._event_file.write(json.dumps({"t": round(t, 2), "sysid": self.sysid, "text": text}) + "\n")
-            self._event_file.flush()
+            try:
+                self._event_file.write(json.dumps({"t": round(t, 2), "sysid": self.sysid, "text": text}) + "\n")
+                self._event_file.flush()
+            except OSError as e:
+                log.error("sysid %s: event log stopped: %s", self.sysid, e)
+                self._event_file = None
         if self.peers is not None:
             raw = text.encode("utf-8")[:32].decode("utf-8", "ignore")
             self.peers.publish_event(code, raw)
@@ -503,10 +523,16 @@ class Daemon:
 
     def _close(self) -> None:
         if self.cfg.log_dir is not None and self.core is not None:
-            (self.cfg.log_dir / f"daemon-{self.sysid}.json").write_text(json.dumps(self.summary(), indent=1))
+            try:
+                (self.cfg.log_dir / f"daemon-{self.sysid}.json").write_text(json.dumps(self.summary(), indent=1))
+            except OSError as e:  # the log is lost, the clean-up below is not
+                log.error("sysid %s: summary not written: %s", self.sysid, e)
         for f in (self._tick_file, self._event_file):
             if f is not None:
-                f.close()
+                try:
+                    f.close()
+                except OSError as e:
+                    log.error("sysid %s: closing a log: %s", self.sysid, e)
         self._tick_file = self._event_file = self._tick_writer = None
         if self.peers is not None:
             self.peers.close()

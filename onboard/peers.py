@@ -232,7 +232,7 @@ class PeerLink:
                 congestion_control=zenoh.CongestionControl.DROP,  # never block the loop
                 priority=zenoh.Priority.DATA_HIGH,
                 express=False,  # let Zenoh batch (<= 1 ms): far fewer wakeups under fan-out
-                reliability=zenoh.Reliability.BEST_EFFORT,  # DESIGN.md; a newer one follows
+                reliability=zenoh.Reliability.BEST_EFFORT,  # docs/design.md; a newer one follows
             )
             self._pub_ack = s.declare_publisher(
                 keyspace.ack_key(cfg.swarm, cfg.sysid),

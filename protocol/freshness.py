@@ -31,7 +31,7 @@ from .signing import KeyLike, as_signer
 class FreshnessConfig:
     """Limits of the timestamp window, in milliseconds."""
 
-    stale_ms: int = 1000  # DESIGN.md: membership/staleness timeout about 1 s
+    stale_ms: int = 1000  # docs/design.md: membership/staleness timeout about 1 s
     future_ms: int = 500  # tolerated clock skew between two autopilots' clocks
 
 

@@ -1,4 +1,4 @@
-"""The Zenoh key space of a swarm (DESIGN.md, "Zenoh key space and messages").
+"""The Zenoh key space of a swarm (docs/design.md, "Interfaces others rely on").
 
 ``vlswarm/<swarm>/state/<sysid>``   agent state, 10 Hz, best effort
 ``vlswarm/<swarm>/alive/<sysid>``   liveliness token (membership)

@@ -1,6 +1,6 @@
 """Message authentication: HMAC-SHA256 truncated to 128 bits (HMAC-SHA256-128).
 
-Why truncated: an agent state must fit in 64 bytes *including* its tag (DESIGN.md: narrow
+Why truncated: an agent state must fit in 64 bytes *including* its tag (docs/design.md: narrow
 radio links; the paper's XBee carried 8.5 Hz). A full 32-byte HMAC-SHA256 tag would take half
 of that. RFC 2104 section 5 allows truncating an HMAC output to its leftmost bits (no fewer
 than half the hash length and no fewer than 80 bits); RFC 4868 standardises exactly this

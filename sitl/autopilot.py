@@ -6,7 +6,7 @@ ArduPlane answers it, returning a ``MAV_RESULT``), :meth:`Autopilot.set_mode`,
 :meth:`Autopilot.gcs_heartbeat`, the parameter calls, :meth:`Autopilot.step` /
 :meth:`Autopilot.advance_to` with simulated time, and :meth:`Autopilot.telemetry`.
 
-Behaviour follows what DESIGN.md records from ArduPlane 4.7-dev SITL:
+Behaviour follows what docs/design.md records from ArduPlane 4.7-dev SITL:
 
 * modes by ``custom_mode`` number (:class:`Mode`); re-selecting the current mode is a no-op
   (ArduPlane's ``set_mode`` returns early), any other mode change clears the GUIDED

@@ -1,4 +1,4 @@
-"""The flight record and report.json / truth.csv / ticks.csv (formats in DESIGN.md).
+"""The flight record and report.json / truth.csv / ticks.csv (formats in docs/design.md).
 
 Formation precision is judged from the simulator's true positions, never from the
 controller's own estimate.

@@ -21,6 +21,9 @@ from sitl.arduplane import ENV_BINARY
 
 ROOT = Path(__file__).resolve().parents[2]
 BINARY = os.environ.get(ENV_BINARY)
+# 1x by default: at 3x on 2 cores the instances, the daemons and Zenoh saturate the machine, and
+# the team sometimes stays in Phase 3 (README, Figures); VLSWARM_ARDUPLANE_SPEEDUPS=1,3 runs both.
+SPEEDUPS = [float(x) for x in os.environ.get("VLSWARM_ARDUPLANE_SPEEDUPS", "1").split(",") if x.strip()]
 
 pytestmark = [
     pytest.mark.arduplane,
@@ -32,13 +35,14 @@ def _fly(out: Path, speedup: float) -> dict:
     r = subprocess.run(
         [sys.executable, "-m", "sitl.cli", "demo", "--arduplane", str(BINARY), "--speedup", f"{speedup:g}",
          "--out", str(out), "--timeout", "1200"],
-        capture_output=True, text=True, timeout=1500 / speedup + 300, cwd=ROOT,
+        capture_output=True, text=True, timeout=1800 / speedup + 300, cwd=ROOT,
     )
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-3000:]
     return json.loads((out / "report.json").read_text())
 
 
-@pytest.mark.parametrize("speedup", [3.0])
+@pytest.mark.timeout(2400)
+@pytest.mark.parametrize("speedup", SPEEDUPS)
 def test_paper_mission_on_arduplane(tmp_path: Path, speedup: float) -> None:
     rep = _fly(tmp_path / "run", speedup)
     assert rep["completed"]
@@ -47,6 +51,7 @@ def test_paper_mission_on_arduplane(tmp_path: Path, speedup: float) -> None:
     f = rep["formation"]["pair_error_m"]
     assert f["p95"] <= 3.0, f
     assert rep["min_separation_m"] >= 10.0
+    assert rep["excursion_m"]["max_m"] <= rep["excursion_m"]["turn_radius_m"] + 10.0  # confined
     # Every daemon lived to the end and was not refused command after command.
     for k in (1, 2, 3):
         d = json.loads((tmp_path / "run" / "logs" / f"daemon-{k}.json").read_text())

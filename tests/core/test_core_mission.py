@@ -319,7 +319,7 @@ def test_keys_kept_are_documented_as_used():
 @pytest.mark.parametrize(("changes", "words"), [
     ({"peers__timeout": 10.0}, "peers.timeout"),
     ({"autopilot__telemetry_timeout": 8.0}, "telemetry_timeout"),
-    ({"formation__d0": 5.0}, "formation.d0"),  # layers 20 m apart keep them apart, but it is tight
+    ({"formation__d0": 5.0, "transitions__formation_tol": 1.0}, "formation.d0"),  # 20 m layers, but tight
     ({"gains__K_thetadot": 0.0}, "K_thetadot"),
     ({"envelope__airspeed_max": 16.0}, "V0"),
     ({"origin__lat": 0.0, "origin__lon": 0.0}, "origin = (0, 0)"),

@@ -237,3 +237,46 @@ def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(fligh
     w = mission.waiting
     d = ((e - w.wp0.east) ** 2 + (n - w.wp0.north) ** 2) ** 0.5
     assert d <= w.R0 + 25.0, f"{d:.0f} m from WP0 90 s after the daemon died"
+
+
+def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
+    """Any exception in the loop: LOITER is commanded and confirmed, then the error propagates
+    (vl-onboard prints one line and exits 3). In-process, so that the fault can be injected."""
+    import threading
+
+    from onboard.daemon import Daemon, DaemonConfig
+    from onboard.mavlink_link import LinkConfig
+    from protocol.zconfig import ZenohSettings
+
+    base = free_ports(1)[0]
+    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP))
+    try:
+        conf = tmp_path / "zenoh.json5"
+        conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))
+        cfg = DaemonConfig(mission=load(MISSION), link=LinkConfig(f"tcp:127.0.0.1:{base}"), key=b"k" * 8 + bytes(range(24)),
+                           sysid=1, zenoh=ZenohSettings(config_file=str(conf)), log_dir=tmp_path / "logs")
+        d = Daemon(cfg)
+        failure: list[BaseException] = []
+
+        def fly() -> None:
+            try:
+                d.run()
+            except BaseException as e:  # what the test is about
+                failure.append(e)
+
+        th = threading.Thread(target=fly, daemon=True)
+        th.start()
+        v = h.swarm.vehicle(1)
+        wait_until(lambda: d.core is not None and d.core.manager.phase >= 1 and int(v.ap.mode) == Mode.GUIDED,
+                   140 / SPEEDUP + 10, "GUIDED in phase 1", check=lambda: None if th.is_alive() else pytest.fail(
+                       f"daemon stopped: {failure}"))
+
+        def broken(*a: object, **k: object) -> None:
+            raise ZeroDivisionError("injected")
+
+        d.core.step = broken  # type: ignore[method-assign]
+        th.join(15.0)
+        assert not th.is_alive() and failure and isinstance(failure[0], ZeroDivisionError)
+        assert int(v.ap.mode) == Mode.LOITER
+    finally:
+        h.stop()

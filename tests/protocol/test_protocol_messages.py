@@ -56,7 +56,7 @@ def test_round_trip(msg: object) -> None:
 
 
 def test_sizes() -> None:
-    assert STATE_SIZE <= 64, "DESIGN.md: a state fits in 64 bytes with its tag"
+    assert STATE_SIZE <= 64, "docs/design.md: a state fits in 64 bytes with its tag"
     assert len(STATE.encode(KEY)) == STATE_SIZE == 55
     assert len(COMMAND.encode(KEY)) == COMMAND_SIZE
     assert len(ACK.encode(KEY)) == ACK_SIZE
