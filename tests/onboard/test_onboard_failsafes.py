@@ -253,8 +253,9 @@ def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
     try:
         conf = tmp_path / "zenoh.json5"
         conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))
-        cfg = DaemonConfig(mission=load(MISSION), link=LinkConfig(f"tcp:127.0.0.1:{base}"), key=b"k" * 8 + bytes(range(24)),
-                           sysid=1, zenoh=ZenohSettings(config_file=str(conf)), log_dir=tmp_path / "logs")
+        cfg = DaemonConfig(mission=load(MISSION), link=LinkConfig(f"tcp:127.0.0.1:{base}"),
+                           key=b"k" * 8 + bytes(range(24)), sysid=1, zenoh=ZenohSettings(config_file=str(conf)),
+                           log_dir=tmp_path / "logs")
         d = Daemon(cfg)
         failure: list[BaseException] = []
 
