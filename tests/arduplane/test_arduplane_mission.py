@@ -61,7 +61,7 @@ def test_paper_mission_on_arduplane(tmp_path: Path, speedup: float) -> None:
     if not rep["completed"] and "4" not in tr:
         # Open (README, Figures): on ArduPlane the formation circling X_c does not always settle
         # (ArduPlane's velocity wobbles with every roll; at r0 = 17 m the roll commands are three
-        # times as jittery as on the stub): 4 runs in 9 stayed in Phase 3.
+        # times as jittery as on the stub): 5 runs in 10 stayed in Phase 3.
         pytest.xfail(f"the team stayed in Phase 3 (entered at {tr['3']:.0f} s): the open Phase-3 limit")
     assert rc == 0 and rep["completed"], out
     assert tr["3"] < tr["4"]
