@@ -87,7 +87,7 @@ def acceleration_to_command(
     # flying slower (at V·a_max/|a_n|). On ArduPlane (0.75 of g·tan(bank)) a 20 m/s splay
     # manoeuvre could not hold R0 = 60 m at 35 deg: the circle swelled to 75 m and the phase
     # law chased its own radial error.
-    a_max = eff * G * math.tan(bank_max)
+    a_max = eff * envelope.max_lateral_accel
     turn_cap = V * a_max / abs(a_n) if abs(a_n) > a_max else math.inf
     speed = min(max(min(airspeed + a_t * link.tau_speed, turn_cap), envelope.airspeed_min), envelope.airspeed_max)
     # The course of the velocity asked for one course-response time ahead. For small

@@ -16,24 +16,28 @@ along its velocity to the sampling instant; ``t`` is in simulated seconds since 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import math
 import os
 import shutil
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from onboard.telemetry import NO_ORIGIN_DEG
 from sitl.truth import TruthRecorder
+
+NO_ORIGIN_E7 = NO_ORIGIN_DEG * 1e7  # GLOBAL_POSITION_INT's lat/lon units
 
 SERIAL0_BASE = 5760  # instance i: SERIAL0 on 5760 + 10·i
 SERIAL1_BASE = 5762
 PORT_STEP = 10
+PR_SET_PDEATHSIG = 1
 ENV_BINARY = "VLSWARM_ARDUPLANE"  # the binary the ArduPlane test tier and `make` look for
 
 
@@ -130,7 +134,7 @@ class Fleet:
                 argv += ["--defaults", defaults]
             log = (d / "arduplane.log").open("w")
             self.procs.append(subprocess.Popen(argv, cwd=d, stdout=log, stderr=subprocess.STDOUT,
-                                               stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent))
+                                               stdin=subprocess.DEVNULL, preexec_fn=die_with_parent))
         deadline = time.monotonic() + timeout
         for i in range(len(c.homes)):
             _wait_port(SERIAL0_BASE + PORT_STEP * i, deadline, self.check)
@@ -160,11 +164,10 @@ class Fleet:
         return (wall - self.launched_wall) * self.cfg.speedup
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
+    """A child gets SIGTERM if its parent dies, even by SIGKILL: no orphan keeps a port or flies on."""
     with contextlib.suppress(Exception):
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _wait_port(port: int, deadline: float, check: Callable[[], None]) -> None:
@@ -195,13 +198,19 @@ class TruthTap:
         self._last: dict[int, tuple[float, float, float, float, float, float, float]] = {}
         self.samples = 0
 
-    def __enter__(self) -> TruthTap:
+    def start(self) -> TruthTap:
         self._thread.start()
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def stop(self) -> None:
         self._stop.set()
         self._thread.join(5.0)
+
+    def __enter__(self) -> TruthTap:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
     def _run(self) -> None:
         os.environ.setdefault("MAVLINK20", "1")
@@ -230,7 +239,7 @@ class TruthTap:
                         m = None
                     if m is None:
                         break
-                    if m.get_srcSystem() != sysid or (abs(m.lat) < 1e5 and abs(m.lon) < 1e5):
+                    if m.get_srcSystem() != sysid or (abs(m.lat) < NO_ORIGIN_E7 and abs(m.lon) < NO_ORIGIN_E7):
                         continue  # no EKF origin yet: offsets from (0, 0)
                     self._last[sysid] = (time.monotonic(), m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3,
                                          m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
@@ -252,6 +261,3 @@ class TruthTap:
             self.recorder.record(round(t, 2), sysid, lat + dlat, lon + dlon, alt - vd * dt)
             self.samples += 1
 
-
-def python() -> str:
-    return sys.executable

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import json
 import os
 import shutil
@@ -34,7 +33,16 @@ from protocol.flags import Flag
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
 from protocol.zconfig import DEFAULT_BASE_PORT, ZenohSettings, loopback_config_text, open_session
-from sitl.arduplane import ArduPlaneError, Fleet, FleetConfig, TruthTap, default_parm, ensure_isolated, find_binary
+from sitl.arduplane import (
+    ArduPlaneError,
+    Fleet,
+    FleetConfig,
+    TruthTap,
+    default_parm,
+    die_with_parent,
+    ensure_isolated,
+    find_binary,
+)
 from sitl.cli_vehicles import _count, _port, _positive
 from sitl.hostile import HostilePeer
 from sitl.report import record_from_logs
@@ -44,7 +52,6 @@ HELP = "the whole mission with real processes: stub vehicles, N vl-onboard daemo
 
 READY, COMPLETE = Flag.READY, Flag.COMPLETE
 TAIL_S = 10.0  # simulated seconds flown after the route is complete
-PR_SET_PDEATHSIG = 1
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -72,12 +79,6 @@ def _default_mission() -> Path:
     return here if here.is_file() else Path("examples/paper.toml")
 
 
-def _die_with_parent() -> None:
-    """Children get SIGTERM if the demo dies, even by SIGKILL: no orphan keeps a port or flies on."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
 class Demo:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
@@ -92,7 +93,7 @@ class Demo:
     def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         log = (self.logs / f"{name}.log").open("w")
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=_die_with_parent)
+                             env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=die_with_parent)
         self.procs[name] = p
         return p
 
@@ -199,7 +200,7 @@ class Demo:
                     completed, done_t = self._fly(watch, gcs, n, epoch)
                 finally:
                     if truth_tap is not None:
-                        truth_tap.__exit__(None, None, None)
+                        truth_tap.stop()
                 sent = dict(hostile.sent) if hostile is not None else {}
         self.stop_all()
         if truth_tap is not None:
@@ -219,7 +220,7 @@ class Demo:
         self.fleet = Fleet(FleetConfig(binary, tuple(homes), self.out / "arduplane", speedup=self.speedup,
                                        start_time=epoch, defaults=(parm,) if parm else ()))
         self.fleet.start()
-        return TruthTap(n, self.fleet, TruthRecorder()).__enter__()
+        return TruthTap(n, self.fleet, TruthRecorder()).start()
 
     @staticmethod
     def _swarm_time(watch: Commander, epoch: float) -> float:

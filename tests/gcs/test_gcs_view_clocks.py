@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import pytest
-import zenoh
+from support import FakePayload, FakeSample
 
 from gcs.view import SwarmView
 from protocol import AgentState
@@ -14,19 +12,6 @@ from protocol.keyspace import state_key
 KEY = b"g" * 32
 SW = "clk"
 T0 = 1_800_000_000.0
-
-
-@dataclass
-class _Payload:
-    data: bytes
-
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
-class _Sample:
-    def __init__(self, key_expr: str, payload: _Payload) -> None:
-        self.key_expr, self.payload, self.kind = key_expr, payload, zenoh.SampleKind.PUT
 
 
 class Wall:
@@ -39,7 +24,7 @@ class Wall:
 
 def feed(view: SwarmView, sysid: int, seq: int, t: float) -> None:
     data = AgentState(sysid, seq, round(t * 1000), 0, 0, 0, 0, 0, 0, 1).encode(KEY)
-    view._on_state(_Sample(state_key(SW, sysid), _Payload(data)))
+    view._on_state(FakeSample(state_key(SW, sysid), FakePayload(data)))
 
 
 def run(view: SwarmView, wall: Wall, offsets: dict[int, float], seconds: float, k0: int = 0,

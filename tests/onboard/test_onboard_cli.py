@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_onboard_integration import wait_until
+from support import wait_until
 
 from protocol.keys import write_key_file
 from sitl.autopilot import Mode

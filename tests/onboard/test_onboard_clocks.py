@@ -14,11 +14,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from support import wait_until
 
 from gcs.cli import render
 from gcs.view import SwarmView
@@ -33,15 +33,6 @@ ROOT = Path(__file__).resolve().parents[2]
 MISSION = ROOT / "examples" / "paper.toml"
 SPEEDUP = 5.0
 OFFSET = 3.0  # s: vehicle 2's clock ahead of vehicle 1's
-
-
-def wait_until(cond: Callable[[], bool], timeout: float, what: str, check: Callable[[], None] = lambda: None) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        check()
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.05)
 
 
 class Pair:

@@ -15,11 +15,12 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from onboard.mission import load
 from protocol.commander import Commander
@@ -37,15 +38,6 @@ ROOT = Path(__file__).resolve().parents[2]
 MISSION = ROOT / "examples" / "paper.toml"
 SPEEDUP = 10.0
 N = 3
-
-
-def wait_until(cond: Callable[[], bool], timeout: float, what: str, check: Callable[[], None] = lambda: None) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        check()
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.05)
 
 
 class Team:

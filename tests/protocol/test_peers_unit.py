@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import FakePayload, FakeSample
 
 from onboard.peers import PeerLink, PeerLinkConfig
 from protocol import Ack, AckResult, AgentState, CommandCode, OperatorCommand, decode
@@ -16,21 +15,6 @@ from protocol.keyspace import alive_key, cmd_key, state_key
 KEY = b"u" * 32
 SW = "unit"
 T0 = 1_700_000_000.0
-
-
-@dataclass
-class _Payload:
-    data: bytes
-
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
-class _Sample:
-    def __init__(self, key_expr: str, payload: _Payload | None, kind: object = None) -> None:
-        self.key_expr = key_expr
-        self.payload = payload
-        self.kind = zenoh.SampleKind.PUT if kind is None else kind
 
 
 class _Pub:
@@ -64,11 +48,11 @@ def state(sysid: int, seq: int, t: float, epoch: int = 0, command: int = 0, phas
 
 
 def feed_state(link: PeerLink, sysid: int, data: bytes, key_sysid: int | None = None) -> None:
-    link._on_state(_Sample(state_key(SW, key_sysid or sysid), _Payload(data)))
+    link._on_state(FakeSample(state_key(SW, key_sysid or sysid), FakePayload(data)))
 
 
 def feed_cmd(link: PeerLink, cmd: OperatorCommand) -> None:
-    link._on_command(_Sample(cmd_key(SW), _Payload(cmd.encode(KEY))))
+    link._on_command(FakeSample(cmd_key(SW), FakePayload(cmd.encode(KEY))))
 
 
 def test_view_ages_and_staleness() -> None:
@@ -102,7 +86,7 @@ def test_rejections_counted_per_reason() -> None:
     feed_state(link, 2, state(2, 3, T0 - 3))  # stale
     feed_state(link, 1, state(1, 1, T0))  # someone else claims our sysid
     feed_state(link, 3, state(3, 1, T0), key_sysid=2)  # signed state of 3 on 2's key
-    link._on_state(_Sample(state_key(SW, 2), None))  # type: ignore[arg-type]  # unreadable
+    link._on_state(FakeSample(state_key(SW, 2), None))  # type: ignore[arg-type]  # unreadable
     assert link.rejected() == {"decode": 3, "auth": 1, "foreign": 2, "future": 1, "stale": 1,
                                "replay": 1}  # fmt: skip
     assert link.counters()["clock_refused"] == 1
@@ -179,7 +163,7 @@ def test_membership_events() -> None:
     link, _, _ = make_link()
 
     def alive(sysid: int, kind: object) -> None:
-        link._on_alive(_Sample(alive_key(SW, sysid), _Payload(b""), kind))
+        link._on_alive(FakeSample(alive_key(SW, sysid), FakePayload(b""), kind))
 
     alive(2, zenoh.SampleKind.PUT)
     alive(2, zenoh.SampleKind.PUT)  # duplicate: one join
@@ -229,7 +213,7 @@ def test_fuzz_callbacks_only_count(data: bytes, where: str) -> None:
     if where == "state":
         feed_state(link, 2, data)
     else:
-        link._on_command(_Sample(cmd_key(SW), _Payload(data)))
+        link._on_command(FakeSample(cmd_key(SW), FakePayload(data)))
     c = link.counters()
     assert c["callback_errors"] == 0
     assert c["decode"] + c["auth"] == 1

@@ -8,6 +8,7 @@ safety.min_separation.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 
@@ -26,15 +27,18 @@ MARGIN = 10.0  # m beyond the turn radius at the envelope's maximum airspeed (49
 BOUND = 60.0  # m: that turn radius plus MARGIN, rounded up; the tests hold every excursion to it
 
 
+def kill_at(phase: int) -> float:
+    """30 s into ``phase`` of the undisturbed seed-0 paper mission (or mid-phase if shorter); the
+    reference flight is simulated once, when a test first asks, not at collection."""
+    return _kill_times()[phase]
+
+
+@functools.cache
 def _kill_times() -> dict[int, float]:
-    """30 s into each phase of the undisturbed seed-0 paper mission (or mid-phase if shorter)."""
     rep = simulate(load(PAPER), SimConfig(n=3, seed=0)).report()
     tr = {int(k): v for k, v in rep["transitions"].items()}
     ends = {1: tr[2], 2: tr[3], 3: tr[4], 4: rep["sim_s"] - 20.0}
     return {p: min(tr[p] + 30.0, 0.5 * (tr[p] + ends[p])) for p in (1, 2, 3, 4)}
-
-
-KILL_AT = _kill_times()
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +57,7 @@ def _phase_at(rec, sysid: int, t: float) -> int:
 @pytest.mark.parametrize("phase", [1, 2, 3, 4])
 @pytest.mark.parametrize("survivors", [1, 2])
 def test_survivors_fly_on_and_stay_in_the_mission_area(mission, phase, survivors):
-    t = KILL_AT[phase]
+    t = kill_at(phase)
     kills = tuple((s, t) for s in (1, 2)[: 3 - survivors])
     rec = simulate(mission, SimConfig(n=3, seed=0, kills=kills, max_time=1200.0))
     rep = rec.report()
@@ -67,9 +71,9 @@ def test_survivors_fly_on_and_stay_in_the_mission_area(mission, phase, survivors
 
 
 def test_a_lone_survivor_circles_the_last_waypoint_in_the_area(mission):
-    rec = simulate(mission, SimConfig(n=3, seed=0, kills=((1, KILL_AT[4]), (2, KILL_AT[4])), tail_s=300.0))
+    rec = simulate(mission, SimConfig(n=3, seed=0, kills=((1, kill_at(4)), (2, kill_at(4))), tail_s=300.0))
     rep = rec.report()
-    assert rep["completed"] and rep["sim_s"] >= KILL_AT[4] + 300.0
+    assert rep["completed"] and rep["sim_s"] >= kill_at(4) + 300.0
     t, P = rec.positions()
     wp = np.array(mission.route.waypoints[-1].as_tuple())
     r = np.hypot(*(P[t >= rep["sim_s"] - 200.0, 2, :2] - wp).T)
@@ -88,7 +92,7 @@ def test_a_team_circling_the_last_waypoint_stays_in_the_area(mission):
 @pytest.mark.parametrize("phase", [2, 3, 4])
 def test_a_lone_survivor_that_holds_circles_and_ends_there(mission, phase):
     m = _with(mission, lone="hold")
-    t = KILL_AT[phase]
+    t = kill_at(phase)
     rec = simulate(m, SimConfig(n=3, seed=0, kills=((1, t), (2, t)), max_time=1200.0))
     rep = rec.report()
     assert not rep["completed"] and rep["held"]
