@@ -294,6 +294,39 @@ def accelerations(
     return out
 
 
+TIE_EPS = 0.05  # rad: agents nearer than this in phase are told apart by their order
+
+
+def tie_break(theta: ArrayLike, idx: ArrayLike, K_max: float) -> Array:
+    """A push apart for agents in the same phase, added to dU/dtheta of the agents ``idx``.
+
+    Not in the paper (its laws are :func:`accelerations`; the core adds this). Agents exactly in
+    phase have the same gradient of Eq. (1), which is an equilibrium of the potential's maximum
+    for the pair: identical aircraft that arrive together (the lockstep
+    simulator's, two survivors of a kill in Phase 1) stayed stacked for good. Within
+    ``TIE_EPS`` of another agent, the earlier one in the team's order is pushed ahead and the
+    later one back, by K_max·(1 - |delta|/TIE_EPS)/10: nothing at TIE_EPS and beyond, so the
+    patterns are unchanged.
+    """
+    th = np.asarray(theta, dtype=float)
+    ks = np.atleast_1d(np.asarray(idx))
+    d = (th[ks][:, None] - th[None, :] + math.pi) % (2.0 * math.pi) - math.pi
+    near = np.clip(1.0 - np.abs(d) / TIE_EPS, 0.0, None)
+    order = np.sign(ks[:, None] - np.arange(th.size)[None, :])  # -1: k is earlier than j
+    return 0.1 * K_max * (near * order).sum(axis=1)
+
+
+def tie_break_acceleration(r: float, theta: ArrayLike, k: int, K_max: float, K_theta: float) -> Array:
+    """The tangential acceleration of agent ``k`` (at ``r`` from the VL) for :func:`tie_break`,
+    as u_theta carries dU/dtheta in (3): -K_theta·tie/r along e_theta, faded to 0 at r -> 0."""
+    th = np.asarray(theta, dtype=float)
+    tie = float(tie_break(th, [k], K_max)[0])
+    if tie == 0.0:
+        return np.zeros(2)
+    u_th = -K_theta * tie / max(r, R_MIN) * min(r / R_MIN, 1.0)
+    return u_th * np.array([-math.sin(th[k]), math.cos(th[k])])
+
+
 def centre_of_mass(X: ArrayLike, V: ArrayLike) -> tuple[Array, Array]:
     """The VL of Eq. (8): the team's centre of mass and its velocity."""
     X = np.asarray(X, dtype=float)

@@ -104,6 +104,7 @@ class Tick:
     actions: tuple[Action, ...]
     commanding: bool  # False while the core holds off (Phase 0, not in GUIDED)
     turn_eff: float = 1.0  # the TurnEfficiency estimate the roll was asked with
+    vel: tuple[float, float, float] | None = None  # the velocity the laws flew (filtered), ENU m/s
 
 
 @dataclass
@@ -191,6 +192,7 @@ class AgentCore:
     wind: WindEstimator = field(init=False)
     turn: TurnEfficiency = field(init=False)
     _last_mode: int | None = None
+    _vel_f: tuple[float, float, float, float] | None = None  # (t, ve, vn, vu) of the velocity filter
 
     def __post_init__(self) -> None:
         if self.sysid not in self.mission.team.sysids:
@@ -224,6 +226,12 @@ class AgentCore:
         self.turn.update(now, air_course if by_roll else own.heading, own.roll, own.airspeed, own.flying)
         V0 = self._nominal_speed()
         self.manager.ground_speed = V0
+        # The turn efficiency above is judged on the raw velocity, and so is the anti-collision's
+        # closest approach (a lagged velocity let two aircraft on one layer close to 7 m); the
+        # laws fly the filtered one.
+        raw_vel = own.vel
+        own = replace(own, vel=self._filtered_velocity(now, own))
+        air = (own.vel[0] - w[0], own.vel[1] - w[1], own.vel[2]) if self.wind.valid else own.vel
         kin = Kinematics(own.pos, own.vel)
         d = self.manager.step(now, kin, peers, command, takeoff_done)
         zero = np.zeros(2)
@@ -247,6 +255,10 @@ class AgentCore:
             omega0=s.omega0, gains=m.gains, constraint=constraint, simplified=m.gains.simplified,
             agents=[k], polar_state=d.polar, p=d.order,
         )[0]
+        if s.M > 1 and len(s.members) > 1:
+            pol = d.polar if d.polar is not None else co.polar(d.team_pos - d.vl.pos, d.team_vel - d.vl.vel)
+            acc = acc + co.tie_break_acceleration(float(pol[0][k]), pol[1], k, float(np.max(np.abs(K))),
+                                                  m.gains.K_theta)
         if s.omega0 != 0.0:
             if m.gains.simplified:
                 acc = _turn_feedforward(acc, d.team_pos[k] - d.vl.pos, d.team_vel[k] - d.vl.vel, s.omega0)
@@ -261,7 +273,7 @@ class AgentCore:
         sf = m.safety
         avoid = (
             avoidance_acceleration(own.pos, others, sf.radius, sf.gain, vertical_margin=sf.vertical_margin,
-                                   own_vel=own.vel, others_vel=others_vel, horizon=sf.horizon_s)
+                                   own_vel=raw_vel, others_vel=others_vel, horizon=sf.horizon_s)
             if len(others) else zero
         )
         total = acc + avoid
@@ -273,7 +285,20 @@ class AgentCore:
             actions.append(guided_command(kind, cmd))
         if by_roll:
             actions.append(AttitudeTarget(cmd.roll))
-        return Tick(d, total, avoid, cmd, tuple(actions), True, self.turn.value)
+        return Tick(d, total, avoid, cmd, tuple(actions), True, self.turn.value, own.vel)
+
+    def _filtered_velocity(self, now: float, own: OwnState) -> tuple[float, float, float]:
+        """The velocity the laws fly on: ``own.vel`` low-passed over ``autopilot.velocity_filter_s``.
+
+        The filter restarts after a gap in the telemetry (over 0.5 s) and on the ground."""
+        tau = self.mission.autopilot.velocity_filter_s
+        last = self._vel_f
+        v = (float(own.vel[0]), float(own.vel[1]), float(own.vel[2]))
+        if tau > 0.0 and last is not None and 0.0 < now - last[0] <= 0.5 and own.flying:
+            a = 1.0 - math.exp(-(now - last[0]) / tau)
+            v = (last[1] + (v[0] - last[1]) * a, last[2] + (v[1] - last[2]) * a, last[3] + (v[2] - last[3]) * a)
+        self._vel_f = (now, *v)
+        return v
 
     def _nominal_speed(self) -> float:
         """Table I's V0 for the estimated wind: on every course its airspeed keeps the

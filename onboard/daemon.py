@@ -361,7 +361,9 @@ class Daemon:
         p = self.fusion.position
         assert p is not None
         if own.position_valid:
-            self.peers.publish_state(lat=p.lat, lon=p.lon, alt=p.alt, vn=p.vn, ve=p.ve, vd=p.vd, phase=int(d.phase),
+            # The velocity the laws flew (autopilot.velocity_filter_s), so that peers see the same.
+            ve, vn, vd = (tick.vel[0], tick.vel[1], -tick.vel[2]) if tick.vel is not None else (p.ve, p.vn, p.vd)
+            self.peers.publish_state(lat=p.lat, lon=p.lon, alt=p.alt, vn=vn, ve=ve, vd=vd, phase=int(d.phase),
                                      epoch=d.epoch, command=self._command_code(d), flags=int(d.flags), time_s=now)
         if not self._phases or self._phases[-1][0] != d.phase:
             self._phases.append([int(d.phase), round(now, 2)])

@@ -245,6 +245,12 @@ class AutopilotLink:
     # after the last one, so a dead companion leaves a circling aircraft); "heading" uses
     # GUIDED_CHANGE_HEADING, a proportional-only heading hold that ArduPlane keeps forever.
     lateral: str = "roll"
+    # s, a first-order low-pass on the velocity the laws fly on (their own, and the one published
+    # to the peers); 0 = off. ArduPlane SITL's airframe answers a roll with a lateral velocity
+    # swing at ~4.6 rad/s (1.3 m/s for 5 deg), six times what the bank alone gives, and the laws'
+    # velocity feedback (0.5-0.7 /s at r0 = 17 m) closed that loop: the roll rang at 1.4 s
+    # (docs/design.md).
+    velocity_filter_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -510,7 +516,9 @@ def _build(doc: dict[str, Any]) -> Mission:
     _within(transitions.potential_eps, "transitions.potential_eps", 0.0, 0.5 * gains.K_pattern * team.n,
             "(half of K_pattern x N)")
     autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
-    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink) if f.name != "lateral"))
+    optional = ("lateral", "velocity_filter_s")  # a string, and a filter that may be off
+    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink) if f.name not in optional))
+    _within(autopilot.velocity_filter_s, "autopilot.velocity_filter_s", 0.0, 5.0, "s")
     if autopilot.lateral not in LATERAL_MODES:
         raise MissionError(f"autopilot.lateral = {autopilot.lateral!r}: expected one of {', '.join(LATERAL_MODES)}")
     _within(autopilot.telemetry_timeout, "autopilot.telemetry_timeout", *TELEMETRY_TIMEOUT_RANGE, "s")

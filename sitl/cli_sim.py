@@ -35,8 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--join", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T",
                    help="the vehicle boots at T instead of 0")
     p.add_argument("--no-auto-go", action="store_true", help="do not give the operator's go")
-    p.add_argument("--airframe", choices=("arduplane", "ideal"), default="arduplane",
-                   help="the stub fitted to ArduPlane SITL (default) or the ideal coordinated airframe")
+    p.add_argument("--airframe", choices=("arduplane", "slip", "ideal"), default="arduplane",
+                   help="the stub fitted to ArduPlane SITL (default), the same with ArduPlane's sideslip in "
+                        "rolls, or the ideal coordinated airframe")
     p.add_argument("--max-time", type=_wrap(_nonneg), default=1500.0, metavar="S", help="simulated limit")
     p.add_argument("--out", required=True, metavar="DIR", help="where report.json and truth.csv go")
 

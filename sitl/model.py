@@ -73,6 +73,23 @@ class ModelParams:
     roll_omega: float = 5.5
     roll_zeta: float = 0.45
     roll_delay: float = 0.1  # s
+    # Sideslip: the velocity swings off the nose as the aircraft rolls, adverse (a roll to the
+    # right slips it left), beta' = (-sideslip_gain·p - beta) / sideslip_tau with p the roll rate.
+    # ArduPlane SITL in a 1.4 s roll oscillation of 5.3 deg: its ground velocity swung 1.3 m/s
+    # sideways, 0.45 s behind the roll, six times what the bank alone gives at that frequency:
+    # SLIP_GAIN (slipping_params) reproduces that. Off (0) by default: the stub's own course hold
+    # (GUIDED_CHANGE_HEADING) is not tuned for it yet.
+    sideslip_gain: float = 0.0  # s
+    sideslip_tau: float = 0.12  # s
+
+
+SLIP_GAIN = 0.21  # s: ArduPlane SITL's sideslip per roll rate (ModelParams.sideslip_gain)
+
+
+def slipping_params() -> ModelParams:
+    """The fitted airframe with ArduPlane SITL's sideslip in rolls (docs/design.md): the one on
+    which the laws' velocity feedback rings unless autopilot.velocity_filter_s is set."""
+    return ModelParams(sideslip_gain=SLIP_GAIN)
 
 
 def ideal_params() -> ModelParams:
@@ -93,6 +110,7 @@ class ModelState:
     heading: float = 0.0  # rad, true heading of the airframe, clockwise from north
     bank: float = 0.0  # rad, positive right wing down (turning right)
     bank_rate: float = 0.0  # rad/s (the second-order roll response)
+    beta: float = 0.0  # rad, sideslip: the air velocity's direction is heading + beta
     accel: float = 0.0  # m/s², rate of change of the airspeed (the second-order response)
     airspeed: float = 0.0  # m/s
     vz_up: float = 0.0  # m/s, positive up: the climb the altitude loop is flying
@@ -211,10 +229,15 @@ class FixedWingModel:
         vz_h = vz - exchange
         # Turn: psi_dot = eff g tan(phi) / V (eff = 1: coordinated).
         heading = (s.heading + p.turn_efficiency * G * math.tan(bank) / v * dt) % (2.0 * math.pi)
-        # Horizontal airspeed is V cos(gamma); ground velocity adds the wind.
+        beta = s.beta
+        if p.sideslip_gain > 0.0:
+            roll_rate = (bank - s.bank) / dt
+            beta += (-p.sideslip_gain * roll_rate - beta) * (1.0 - math.exp(-dt / p.sideslip_tau))
+            s.beta = beta
+        # Horizontal airspeed is V cos(gamma), along heading + beta; ground velocity adds the wind.
         v_h = math.sqrt(max(v**2 - vz_h**2, 0.0))
-        s.north += (v_h * math.cos(heading) + self.wind_north) * dt
-        s.east += (v_h * math.sin(heading) + self.wind_east) * dt
+        s.north += (v_h * math.cos(heading + beta) + self.wind_north) * dt
+        s.east += (v_h * math.sin(heading + beta) + self.wind_east) * dt
         alt = s.alt + vz_h * dt
         s.airspeed, s.bank, s.vz_up, s.heading, s.alt = v, bank, vz, heading, alt
         s.vz_true = vz_h
@@ -222,7 +245,7 @@ class FixedWingModel:
             s.alt = self.home_alt
             s.on_ground = True
             s.airspeed = 0.0
-            s.vz_up = s.vz_true = s.accel = s.bank_rate = 0.0
+            s.vz_up = s.vz_true = s.accel = s.bank_rate = s.beta = 0.0
             s.bank = 0.0
 
     def _step_ground(self, dt: float) -> None:
@@ -245,9 +268,10 @@ class FixedWingModel:
         if s.on_ground:
             return (s.airspeed * math.cos(s.heading), s.airspeed * math.sin(s.heading), 0.0)
         v_h = math.sqrt(max(s.airspeed**2 - s.vz_true**2, 0.0))
+        track = s.heading + s.beta
         return (
-            v_h * math.cos(s.heading) + self.wind_north,
-            v_h * math.sin(s.heading) + self.wind_east,
+            v_h * math.cos(track) + self.wind_north,
+            v_h * math.sin(track) + self.wind_east,
             s.vz_true,
         )
 

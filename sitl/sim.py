@@ -17,10 +17,14 @@ from onboard.core import AgentCore, AttitudeTarget, OwnState, Tick
 from onboard.mission import Mission, Team
 from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from sitl.autopilot import Autopilot
-from sitl.model import ideal_params, wind_components
+from sitl.model import ModelParams, ideal_params, slipping_params, wind_components
 from sitl.report import FlightRecord
 
 TICK = 0.1  # s, the daemon's 10 Hz loop
+
+
+# SimConfig.airframe -> the stub's airframe.
+AIRFRAMES = {"arduplane": ModelParams, "slip": slipping_params, "ideal": ideal_params}
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,7 +43,9 @@ class SimConfig:
     max_time: float = 1500.0
     tail_s: float = 10.0  # flown after the route is complete
     hold_s: float = 120.0  # flown with every live agent alone and holding (safety.lone = "hold")
-    airframe: str = "arduplane"  # the stub fitted to ArduPlane SITL, or "ideal" (sitl.model.ideal_params)
+    # The stub fitted to ArduPlane SITL, "slip" the same with ArduPlane's sideslip in rolls
+    # (sitl.model.slipping_params), or "ideal" (sitl.model.ideal_params).
+    airframe: str = "arduplane"
 
 
 @dataclass(eq=False)
@@ -120,7 +126,7 @@ class Simulation:
                     "ROLL_LIMIT_DEG": m.envelope.max_bank_deg, "TKOFF_ALT": m.altitude_of(sysid),
                     "AIRSPEED_CRUISE": m.V0,
                 },
-                model=ideal_params() if cfg.airframe == "ideal" else None,
+                model=AIRFRAMES[cfg.airframe](),
             )
             self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot, box))
         self._by_sysid = {a.sysid: a for a in self.agents}
@@ -226,7 +232,7 @@ class Simulation:
     def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick, alive: list[_Agent]) -> None:
         """Put ``a``'s state on the bus to every other agent in ``alive`` (those alive now)."""
         d = tick.decision
-        msg = (now, PeerState(a.sysid, Kinematics(own.pos, own.vel), d.phase, d.epoch, d.flags, 0.0))
+        msg = (now, PeerState(a.sysid, Kinematics(own.pos, tick.vel or own.vel), d.phase, d.epoch, d.flags, 0.0))
         cfg = self.cfg
         delay = cfg.latency_ms / 1000.0
         # Receivers that share a delivery time share one bus entry (N entries per tick, not

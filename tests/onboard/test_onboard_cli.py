@@ -149,7 +149,7 @@ LATE_CASES = {
     "all-zero key": (lambda tmp, key, u: ["--mission", str(MISSION), "--mavlink", u, "--key-file",
                                           str(weak_key(tmp))], 2, ("weak key", "0x00")),
     "telemetry failsafe off": (lambda tmp, key, u: _m(tmp, key, u,
-                                                      ("[wind]", "[autopilot]\ntelemetry_timeout = 1e9\n[wind]")),
+                                                      ("[autopilot]\n", "[autopilot]\ntelemetry_timeout = 1e9\n")),
                                2, ("autopilot.telemetry_timeout", "1e+09")),
     "wp0 at lat 0 lon 0": (lambda tmp, key, u: _m(tmp, key, u, ("wp0 = { east = 0.0, north = 140.0 }",
                                                               "wp0 = { lat = 0.0, lon = 0.0 }")),

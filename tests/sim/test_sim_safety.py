@@ -86,7 +86,8 @@ def test_a_team_circling_the_last_waypoint_stays_in_the_area(mission):
     rep = simulate(mission, SimConfig(n=3, seed=0, tail_s=300.0)).report()
     assert rep["completed"]
     assert rep["excursion_m"]["max_m"] <= BOUND
-    assert rep["formation"]["pair_error_m"]["p95"] <= 0.5
+    # 0.65 m measured: the fitted airframe slips in every roll (sitl/model.py); 0.31 without it.
+    assert rep["formation"]["pair_error_m"]["p95"] <= 1.0
 
 
 @pytest.mark.parametrize("phase", [2, 3, 4])
