@@ -19,7 +19,7 @@ test: $(STAMP)
 # The edit-test loop: ruff and the pure tiers (no process, no socket), well under a minute.
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not integration and not arduplane" tests/core tests/protocol
+	$(BIN)/python -m pytest -q -m "not integration and not arduplane" tests/onboard/law tests/onboard/agent tests/onboard/test_onboard_mission.py tests/protocol tests/onboard/adapters/test_peers_unit.py tests/gcs/test_gcs_swarmclock.py
 
 # The mission on real ArduPlane SITL (VLSWARM_ARDUPLANE names the binary; .ci/run sets it).
 test-arduplane: $(STAMP)

@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from onboard.coordination import (
+from onboard.law.coordination import (
     PlainGains,
     accelerations,
     law_flight,

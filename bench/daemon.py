@@ -1,7 +1,7 @@
 """Benchmark of `vl-onboard`: telemetry-in to command-out latency of real daemons against the stub.
 
 For each speedup, N stub vehicles run in this process (real MAVLink 2 over TCP) and N daemons
-run as their own processes (``python -m onboard.cli``), meshed over Zenoh on loopback, flying
+run as their own processes (``python -m onboard.adapters.cli``), meshed over Zenoh on loopback, flying
 the paper's mission for ``--seconds`` of wall clock (take-off, then the waiting circle: phase 1
 runs the whole coordination law against live peers). Then SIGTERM, and figures:
 
@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from protocol.keys import write_key_file  # noqa: E402
-from protocol.zconfig import loopback_config_text  # noqa: E402
+from protocol.shared.zenoh_session import loopback_config_text  # noqa: E402
 from sitl.mavlink_server import MSG_GLOBAL_POSITION_INT, Swarm, VehicleServer, start_in_thread  # noqa: E402
 from sitl.ports import free_ports  # noqa: E402
 
@@ -97,7 +97,7 @@ def run(n: int, speedup: float, seconds: float, tmp: Path) -> dict[str, Any]:
             conf = tmp / f"zenoh-{sysid}.json5"
             conf.write_text(loopback_config_text([endpoints[i]], [e for e in endpoints if e != endpoints[i]]))
             procs[sysid] = subprocess.Popen(
-                [sys.executable, "-m", "onboard.cli", "--mission", str(MISSION), "--mavlink",
+                [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION), "--mavlink",
                  f"tcp:127.0.0.1:{base + 10 * i}", "--sysid", str(sysid), "--key-file", str(key),
                  "--zenoh-config", str(conf), "--log-dir", str(logs)],
                 stdout=(tmp / f"d{sysid}.out").open("w"), stderr=subprocess.STDOUT, cwd=ROOT,

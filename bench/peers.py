@@ -1,6 +1,6 @@
 """Benchmark of the peer link: N agents publishing 10 Hz signed states over real Zenoh.
 
-Each agent is a real :class:`onboard.peers.PeerLink` with its own Zenoh session (so every
+Each agent is a real :class:`onboard.adapters.peers.PeerLink` with its own Zenoh session (so every
 state is signed, sent, received, authenticated and checked by every other agent), the
 agents spread over a few worker processes. Topologies:
 
@@ -50,7 +50,7 @@ def _worker(
 ) -> None:
     import numpy as np
 
-    from onboard.peers import PeerLink, PeerLinkConfig
+    from onboard.adapters.peers import PeerLink, PeerLinkConfig
     from protocol.keyspace import sysid_of
 
     window: list[float] = [float("inf"), float("-inf")]  # [start, end] UNIX s, set by parent
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import numpy as np
 
-    from protocol.zconfig import ZenohSettings, open_session
+    from protocol.shared.zenoh_session import ZenohSettings, open_session
     from sitl.ports import free_ports
 
     n = args.agents

@@ -6,7 +6,7 @@ because a live member is not ready (``--force`` overrides); 4 a command was not 
 ACCEPTED by every target (the missing and refusing sysids are named).
 
 The GCS joins the swarm as a Zenoh peer without a listener. By default it connects to the
-loopback ports the daemons listen on by default (:func:`protocol.zconfig.loopback_settings`,
+loopback ports the daemons listen on by default (:func:`protocol.shared.zenoh_session.loopback_settings`,
 sysids 1..:data:`DEFAULT_MAX_SYSID`); anything else -- another host, TLS, a router -- is a
 ``--zenoh-config`` file, such as the ``zenoh.json5`` that ``vl-sitl demo`` writes.
 
@@ -26,13 +26,13 @@ from dataclasses import dataclass
 from typing import Any, Final, NoReturn
 
 from protocol import keyspace
-from protocol.cliargs import OneLineParser, positive, sysid
 from protocol.commander import DEFAULT_OPERATOR_ID, Commander, CommandResult
 from protocol.errors import REASONS, ProtocolError
 from protocol.flags import Flag, condition_bits, waypoint_index
 from protocol.keys import resolve_key
 from protocol.messages import MODE_UNKNOWN, AckResult, CommandCode, Health
-from protocol.zconfig import ZenohSettings, loopback_settings, open_session
+from protocol.shared.cliargs import OneLineParser, positive, sysid
+from protocol.shared.zenoh_session import ZenohSettings, loopback_settings, open_session
 
 from .view import AgentView, SwarmView
 

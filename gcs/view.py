@@ -3,7 +3,7 @@
 :class:`SwarmView` subscribes, on an open Zenoh session, to one swarm's ``state/*``,
 ``status/*``, ``event/*`` and liveliness ``alive/*``. Everything but the tokens is signed:
 a payload is authenticated first and checked for freshness on the swarm's clock
-(:class:`protocol.swarmclock.SwarmClock`), and whatever fails is counted under its reason
+(:class:`gcs.swarmclock.SwarmClock`), and whatever fails is counted under its reason
 (:meth:`SwarmView.rejected`) and otherwise ignored -- in particular it never creates an agent.
 
 The clock follows one agent's states (the *reference*: the first heard, until it has been
@@ -37,13 +37,13 @@ from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
+from gcs.swarmclock import SwarmClock
 from protocol import keyspace
 from protocol.errors import REASONS, CodecError, KeyspaceError
 from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
 from protocol.messages import AgentState, Event, Message, Status, decode
+from protocol.shared.zenoh_session import undeclare_all
 from protocol.signing import KeyLike, as_signer
-from protocol.swarmclock import SwarmClock
-from protocol.zconfig import undeclare_all
 
 log = logging.getLogger("vlswarm.gcs")
 

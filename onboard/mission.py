@@ -87,7 +87,7 @@ class Envelope:
     """What the airframe can do; every command stays inside it.
 
     ``max_climb``/``max_sink`` (m/s, ArduPlane's TECS_CLMB_MAX/TECS_SINK_MAX) are not commanded
-    (each aircraft holds one layer); onboard/telemetry.py uses them to refuse vertical speeds
+    (each aircraft holds one layer); onboard/adapters/telemetry.py uses them to refuse vertical speeds
     and altitude jumps the airframe cannot produce.
     """
 
@@ -202,7 +202,7 @@ class Safety:
     radius: float = 15.0  # active only inside this horizontal distance
     # 60 pushed 0.06 m/s² at 8 m: two fixed wings on a collision course met within 1 m. 3000
     # gives 2.7 m/s² there (40 % of the bank limit's turn) and kept >= 9.4 m in the crossings
-    # of tests/sim/test_sim_safety.py.
+    # of tests/sitl/test_sim_safety.py.
     gain: float = 3000.0
     min_separation: float = 8.0  # the safety distance a flight is judged against
     vertical_margin: float = 10.0  # m: pairs closer than this in altitude are judged horizontally
@@ -249,7 +249,7 @@ class AutopilotLink:
 
 @dataclass(frozen=True, slots=True)
 class WindSettings:
-    """How the core handles the wind (onboard/wind.py).
+    """How the core handles the wind (onboard/law/wind.py).
 
     The laws are in the ground frame; in a wind W the airspeed a ground speed V needs ranges
     over [V - W, V + W] with the course. With ``adapt_speed`` the nominal ground speed of

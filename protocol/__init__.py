@@ -1,7 +1,7 @@
 """vlswarm wire protocol: signed compact messages, the Zenoh key space, swarm keys.
 
 Depends on nothing else of vlswarm. The codec (:mod:`protocol.messages`,
-:mod:`protocol.freshness`) is pure; only :mod:`protocol.zconfig` and
+:mod:`protocol.freshness`) is pure; only :mod:`protocol.shared.zenoh_session` and
 :mod:`protocol.commander` touch Zenoh, and import it lazily.
 """
 

@@ -2,7 +2,7 @@
 
 Used by the GCS (``vl-gcs go``/``abort``) and by tests; lives in :mod:`protocol` because the
 GCS may import only this package. It needs an open Zenoh session (see
-:func:`protocol.zconfig.open_session`), which it does not close.
+:func:`protocol.shared.zenoh_session.open_session`), which it does not close.
 
 A fresh epoch is one larger than every epoch seen: in the agents' states (the commander
 listens to them first, briefly) and in the commander's own previous commands. The command is
@@ -20,12 +20,13 @@ from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Final
 
+from protocol.shared.zenoh_session import undeclare_all
+
 from . import keyspace
 from .errors import CodecError
 from .freshness import ClockConfig, FreshnessConfig, Receiver
 from .messages import Ack, AckResult, AgentState, CommandCode, OperatorCommand
 from .signing import KeyLike, as_signer
-from .zconfig import undeclare_all
 
 DEFAULT_OPERATOR_ID: Final[int] = 255  # MAVLink's customary GCS system id
 MAX_EPOCH: Final[int] = 0xFFFF

@@ -1,8 +1,8 @@
 """The bits of :attr:`protocol.messages.AgentState.flags`, as the phase manager sets them.
 
 The codec treats ``flags`` as opaque; the meaning lives here (rather than in
-``onboard.phases``) because the GCS may import only :mod:`protocol` and must still tell the
-operator why an agent is not ready for ``go``. ``onboard.phases`` imports them from here.
+``onboard.agent.phases``) because the GCS may import only :mod:`protocol` and must still tell the
+operator why an agent is not ready for ``go``. ``onboard.agent.phases`` imports them from here.
 
 Low byte: one bit per condition (:class:`Flag`). High byte (bits 8-15): the index of the route
 waypoint the team is flying to in phase 4 (:func:`waypoint_index`).

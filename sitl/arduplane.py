@@ -29,7 +29,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from onboard.telemetry import NO_ORIGIN_DEG
+from onboard.adapters.telemetry import NO_ORIGIN_DEG
 from sitl.truth import TruthRecorder
 
 NO_ORIGIN_E7 = NO_ORIGIN_DEG * 1e7  # GLOBAL_POSITION_INT's lat/lon units

@@ -14,7 +14,7 @@ import argparse
 import importlib
 import sys
 
-from protocol.cliargs import OneLineParser
+from protocol.shared.cliargs import OneLineParser
 
 SUBCOMMANDS: dict[str, str] = {
     "vehicles": "sitl.cli_vehicles",

@@ -32,7 +32,7 @@ from protocol.commander import Commander
 from protocol.flags import Flag
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
-from protocol.zconfig import DEFAULT_BASE_PORT, ZenohSettings, loopback_config_text, open_session
+from protocol.shared.zenoh_session import DEFAULT_BASE_PORT, ZenohSettings, loopback_config_text, open_session
 from sitl.arduplane import (
     ArduPlaneError,
     Fleet,
@@ -178,7 +178,7 @@ class Demo:
             self._spawn("vehicles", veh)
         for k in range(1, n + 1):
             self._spawn(f"onboard-{k}", [
-                py, "-m", "onboard.cli", "--mission", str(mfile), "--sysid", str(k),
+                py, "-m", "onboard.adapters.cli", "--mission", str(mfile), "--sysid", str(k),
                 "--mavlink", f"tcp:127.0.0.1:{a.base_port + 10 * (k - 1)}", "--key-file", str(key_file),
                 "--zenoh-config", str(self.logs / f"zenoh-{k}.json5"), "--log-dir", str(self.logs),
                 "--connect-timeout", "30",

@@ -10,7 +10,7 @@ import math
 import signal
 import sys
 
-from protocol.cliargs import positive as _positive
+from protocol.shared.cliargs import positive as _positive
 from sitl.faults import FaultPlan, parse_at, parse_glitch, parse_gps_loss, parse_loss
 from sitl.mavlink_server import Swarm
 from sitl.truth import TruthRecorder

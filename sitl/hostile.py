@@ -17,7 +17,7 @@ from typing import Any
 
 from protocol import keyspace
 from protocol.messages import AgentState, CommandCode, OperatorCommand
-from protocol.zconfig import undeclare_all
+from protocol.shared.zenoh_session import undeclare_all
 
 
 class HostilePeer:

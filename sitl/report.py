@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 import pymap3d
 
-from onboard.guidance import mission_area, turn_radius
+from onboard.adapters.ticklog import TICK_COLUMNS, tick_row
+from onboard.law.guidance import mission_area, turn_radius
 from onboard.mission import Mission
-from onboard.ticklog import TICK_COLUMNS, tick_row
 from protocol.errors import REASONS
 
 
@@ -164,7 +164,7 @@ class FlightRecord:
         return best
 
     def excursion(self) -> dict[str, float]:
-        """How far any aircraft strayed from the mission area (onboard.guidance.mission_area).
+        """How far any aircraft strayed from the mission area (onboard.law.guidance.mission_area).
 
         From the tick an agent entered Phase 1 (the take-off roll and climb are the
         autopilot's, from the field), while it is alive: the largest distance (m), and the

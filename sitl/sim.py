@@ -13,9 +13,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from onboard.core import AgentCore, AttitudeTarget, OwnState, Tick
+from onboard.agent.core import AgentCore, AttitudeTarget, OwnState, Tick
+from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from onboard.mission import Mission, Team
-from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from sitl.autopilot import Autopilot
 from sitl.model import ideal_params, wind_components
 from sitl.report import FlightRecord

@@ -1,6 +1,6 @@
 """vl-gcs against fake agents over real Zenoh sessions on loopback (no multicast, explicit ports).
 
-The fake agents are real :class:`onboard.peers.PeerLink` instances ticking at 10 Hz from a
+The fake agents are real :class:`onboard.adapters.peers.PeerLink` instances ticking at 10 Hz from a
 background thread, on a clock that runs 10x faster than the wall clock and 1000 s ahead of
 it (a SITL under ``--speedup 10``), so every timestamp the GCS writes or judges goes through
 its SwarmClock. The CLI runs in-process: ``gcs.cli.run([...])`` raising SystemExit.
@@ -24,12 +24,12 @@ import pytest
 
 from gcs.cli import render, run
 from gcs.view import SwarmView
-from onboard.peers import PeerLink, PeerLinkConfig
+from onboard.adapters.peers import PeerLink, PeerLinkConfig
 from protocol import AgentState, CommandCode, Health
 from protocol.flags import Flag
 from protocol.keys import write_key_file
 from protocol.keyspace import state_key
-from protocol.zconfig import ZenohSettings, open_session
+from protocol.shared.zenoh_session import ZenohSettings, open_session
 from sitl.ports import free_ports
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]

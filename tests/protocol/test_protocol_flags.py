@@ -15,7 +15,7 @@ def test_values_are_the_phase_managers() -> None:
 
 
 def test_same_as_onboard_phases() -> None:
-    phases = pytest.importorskip("onboard.phases")
+    phases = pytest.importorskip("onboard.agent.phases")
     assert {f.name: f.value for f in phases.Flag} == {f.name: f.value for f in Flag}
     assert phases.WP_SHIFT == 8
 

@@ -77,8 +77,8 @@ def test_hostile_liveliness_tokens_over_real_zenoh_are_ignored_without_errors(ca
     """``alive/٢`` once joined as sysid 2; ``alive/²`` raised in a callback thousands of times."""
     import time
 
-    from onboard.peers import PeerLink, PeerLinkConfig
-    from protocol.zconfig import ZenohSettings, open_session
+    from onboard.adapters.peers import PeerLink, PeerLinkConfig
+    from protocol.shared.zenoh_session import ZenohSettings, open_session
     from sitl.ports import free_ports
 
     port = free_ports(1)[0]

@@ -1,0 +1,651 @@
+"""The peer link: the onboard Zenoh adapter between the daemon and the rest of the swarm.
+
+What it does (issue 4):
+
+* publishes the agent's signed state (:meth:`PeerLink.publish_state`, called by the daemon at
+  each 10 Hz tick) on ``vlswarm/<swarm>/state/<sysid>``;
+* follows the team's states and keeps each peer's last one, with its age
+  (:meth:`PeerLink.view`);
+* declares a liveliness token ``.../alive/<sysid>`` and follows the others' (join and leave
+  events, :meth:`PeerLink.take_membership_events`);
+* drops and counts, per reason, what fails to decode, fails its tag, is replayed, stale, from
+  the future or from a sysid outside the team (:meth:`PeerLink.counters`);
+* receives operator commands on ``.../cmd``, acks them on ``.../ack/<sysid>`` and tracks the
+  highest authenticated command epoch seen -- from the operator or from a peer's state -- so
+  an agent that missed a command follows its peers (:meth:`PeerLink.epoch_info`).
+
+Threading: Zenoh calls the callbacks on its own threads. They only decode, check and store
+under one lock; nothing they do can block for long or raise. The daemon's thread does all
+sending (states, acks, events), so a slow network never stalls a callback and a stalled
+daemon stops acking -- which is the truth about it.
+
+Trust: states and commands are authenticated (HMAC under the swarm key). Liveliness tokens
+are not (Zenoh carries them without our tag): they are used for prompt *leave* detection and
+as a hint; a peer is in :meth:`PeerLink.view` only through a fresh authenticated state.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, Final
+
+from protocol import keyspace
+from protocol.errors import REASONS, CodecError, KeyspaceError, LinkError
+from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
+from protocol.messages import (
+    MAX_PHASE,
+    Ack,
+    AckResult,
+    AgentState,
+    CommandCode,
+    Event,
+    EventCode,
+    OperatorCommand,
+    Status,
+)
+from protocol.shared.zenoh_session import ZenohSettings, loopback_settings, open_session, undeclare_all
+from protocol.signing import KeyLike, as_signer
+
+log = logging.getLogger("vlswarm.peers")
+
+_LOG_EVERY_S: Final[float] = 5.0  # rate limit of rejection warnings, per reason
+_MAX_QUEUED: Final[int] = 256  # bound on queued commands/acks/membership events
+_CLOCK_WARN_EVERY_S: Final[float] = 30.0  # rate limit of clock warnings, per peer
+
+
+@dataclass(frozen=True)
+class PeerLinkConfig:
+    """Settings of one agent's peer link.
+
+    ``team``: the sysids allowed to speak as team members (None: any authenticated sysid).
+    ``operators``: the sender ids whose commands are obeyed (None: any authenticated one).
+    ``zenoh``: session settings (None: :func:`protocol.shared.zenoh_session.loopback_settings`).
+    ``stale_s``: states older than this are refused and drop out of the view.
+    ``future_s``: tolerated clock skew; states further ahead are refused as ``future``.
+    ``max_clock_offset_s``: a peer whose clock is further than this from ours is refused
+    (counted as ``future``/``stale`` and in ``clock_refused``, with a warning); within it each
+    peer's offset is estimated and its states aged on its own clock
+    (:class:`protocol.freshness.Freshness`). ``warn_clock_offset_s``: an offset worth a warning.
+    ``auto_ack``: ack every authenticated command at the next :meth:`PeerLink.service`
+    (ACCEPTED, or OUTDATED if its epoch is older than ours); False: a command that advances
+    the epoch is acked only when the daemon calls :meth:`PeerLink.ack` (after its phase
+    manager decided); resends of the current epoch and outdated ones are answered anyway.
+    """
+
+    swarm: str
+    sysid: int
+    team: frozenset[int] | None = None
+    operators: frozenset[int] | None = None
+    zenoh: ZenohSettings | None = None
+    stale_s: float = 1.0
+    future_s: float = 0.5
+    auto_ack: bool = True
+    max_clock_offset_s: float = 10.0
+    warn_clock_offset_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        keyspace.check_swarm(self.swarm)
+        if not 1 <= self.sysid <= 255:
+            raise ValueError(f"sysid must be in 1..255, got {self.sysid}")
+        if self.stale_s <= 0 or self.future_s < 0:
+            raise ValueError("stale_s must be > 0 and future_s >= 0")
+        if not 0 < self.warn_clock_offset_s <= self.max_clock_offset_s:
+            raise ValueError("clock offsets: need 0 < warn_clock_offset_s <= max_clock_offset_s")
+
+
+@dataclass(frozen=True)
+class PeerEntry:
+    """A peer as last heard: its state, the state's age (s) and whether its token is alive."""
+
+    state: AgentState
+    age: float
+    alive: bool
+    rx_time: float
+
+
+@dataclass(frozen=True)
+class EpochInfo:
+    """The highest authenticated command epoch seen, and what set it.
+
+    ``via`` is "operator" (the command itself reached us), "peer" (a peer's state carried a
+    newer epoch: we missed the command) or "init" (epoch 0, nothing yet). ``source`` is the
+    operator's sender id or the peer's sysid.
+    """
+
+    epoch: int = 0
+    command: CommandCode = CommandCode.NONE
+    source: int = 0
+    via: str = "init"
+    time: float = 0.0
+
+
+@dataclass(frozen=True)
+class MembershipEvent:
+    """A liveliness token appeared ("join") or went away ("leave")."""
+
+    kind: str
+    sysid: int
+    time: float
+
+
+@dataclass
+class _Pending:
+    cmd: OperatorCommand
+    result: AckResult
+    agent_epoch: int = field(default=0)
+
+
+class PeerLink:
+    """One agent's Zenoh link to its team. Use as a context manager.
+
+    ``clock`` returns UNIX seconds on the same clock as the states' timestamps (the
+    autopilot's time in flight; ``time.time`` by default). ``session``: an already open Zenoh
+    session to use (not closed by the link); None opens one from ``config.zenoh``.
+    """
+
+    def __init__(
+        self,
+        config: PeerLinkConfig,
+        key: KeyLike,
+        *,
+        clock: Callable[[], float] = time.time,
+        session: Any | None = None,
+    ) -> None:
+        self.config = config
+        self._signer = as_signer(key)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._rx = Receiver(
+            self._signer,
+            # Our own sysid is not a peer: a state on it is someone replaying ours (or a
+            # confused key holder), refused as foreign before it could pass for a clock.
+            team=None if config.team is None else config.team - {config.sysid},
+            operators=config.operators,
+            freshness=FreshnessConfig(
+                stale_ms=round(config.stale_s * 1000), future_ms=round(config.future_s * 1000)
+            ),
+            clocks=ClockConfig(
+                max_offset_ms=round(config.max_clock_offset_s * 1000),
+                warn_offset_ms=round(config.warn_clock_offset_s * 1000),
+            ),
+        )
+        self._extra = {
+            "sent": 0, "send_errors": 0, "joins": 0, "leaves": 0,
+            "commands": 0, "acks_sent": 0, "ignored": 0, "callback_errors": 0,
+            "clock_warnings": 0,
+        }  # fmt: skip
+        self._clock_told: dict[int, tuple[float, int]] = {}  # sysid -> (monotonic time told, refusals then)
+        self._peers: dict[int, tuple[AgentState, float]] = {}
+        self._alive: set[int] = set()
+        self._events: deque[MembershipEvent] = deque(maxlen=_MAX_QUEUED)
+        self._commands: deque[OperatorCommand] = deque(maxlen=_MAX_QUEUED)
+        self._pending_acks: deque[_Pending] = deque(maxlen=_MAX_QUEUED)
+        self._epoch = EpochInfo()
+        self._decision: tuple[int, AckResult] = (-1, AckResult.ACCEPTED)  # last ack(): epoch, result
+        self._phase = 0
+        self._seq = 0
+        self._last_log: dict[str, float] = {}
+        self._given_session = session
+        self._session: Any | None = None
+        self._entities: list[Any] = []
+        self._pub_state: Any | None = None
+        self._pub_ack: Any | None = None
+        self._pub_event: Any | None = None
+        self._pub_status: Any | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> PeerLink:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Open the session (unless given one), declare publishers, subscribers and token."""
+        import zenoh
+
+        cfg = self.config
+        if self._entities:
+            raise LinkError("peer link already open")
+        if self._given_session is not None:
+            self._session = self._given_session
+        else:
+            team = cfg.team if cfg.team is not None else ()
+            settings = cfg.zenoh or loopback_settings(cfg.sysid, team)
+            self._session = open_session(settings)
+        s = self._session
+        try:
+            self._pub_state = s.declare_publisher(
+                keyspace.state_key(cfg.swarm, cfg.sysid),
+                congestion_control=zenoh.CongestionControl.DROP,  # never block the loop
+                priority=zenoh.Priority.DATA_HIGH,
+                express=False,  # let Zenoh batch (<= 1 ms): far fewer wakeups under fan-out
+                reliability=zenoh.Reliability.BEST_EFFORT,  # docs/design.md; a newer one follows
+            )
+            self._pub_ack = s.declare_publisher(
+                keyspace.ack_key(cfg.swarm, cfg.sysid),
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
+                express=True,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._pub_event = s.declare_publisher(
+                keyspace.event_key(cfg.swarm, cfg.sysid),
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._pub_status = s.declare_publisher(
+                keyspace.status_key(cfg.swarm, cfg.sysid),
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.BEST_EFFORT,  # ~1 Hz; the next one replaces it
+            )
+            self._entities += [self._pub_state, self._pub_ack, self._pub_event, self._pub_status]
+            remote = zenoh.Locality.REMOTE  # our own puts are not news
+            self._entities.append(
+                s.declare_subscriber(
+                    keyspace.state_all(cfg.swarm), self._on_state, allowed_origin=remote
+                )
+            )
+            self._entities.append(
+                s.declare_subscriber(keyspace.cmd_key(cfg.swarm), self._on_command)
+            )
+            self._entities.append(
+                s.liveliness().declare_token(keyspace.alive_key(cfg.swarm, cfg.sysid))
+            )
+            self._entities.append(
+                s.liveliness().declare_subscriber(
+                    keyspace.alive_all(cfg.swarm), self._on_alive, history=True
+                )
+            )
+        except Exception as e:
+            self.close()
+            raise LinkError(f"cannot declare zenoh entities: {e}") from e
+
+    def close(self) -> None:
+        """Undeclare everything (peers see our token go: a leave) and close our session."""
+        undeclare_all(self._entities)
+        if self._session is not None and self._given_session is None:
+            try:
+                self._session.close()
+            except Exception as e:
+                log.debug("session close: %s", e)
+        self._session = None
+
+    # ------------------------------------------------------------------ daemon side
+    def publish_state(
+        self,
+        *,
+        lat: float,
+        lon: float,
+        alt: float,
+        vn: float,
+        ve: float,
+        vd: float,
+        phase: int,
+        epoch: int | None = None,
+        command: int | None = None,
+        flags: int = 0,
+        time_s: float | None = None,
+    ) -> AgentState:
+        """Sign and publish our state (degrees, metres AMSL, m/s NED); return what was sent.
+
+        ``epoch``/``command`` default to :meth:`epoch_info` (the highest epoch seen), so a
+        daemon without a phase manager still relays epochs. ``time_s`` defaults to the link's
+        clock. Transport failures are counted (``send_errors``), never raised; a field out of
+        range is a caller bug and raises ValueError. Pending acks are sent first.
+        """
+        if not 0 <= phase <= MAX_PHASE:
+            raise ValueError(f"phase must be in 0..{MAX_PHASE}, got {phase}")
+        self.service()
+        with self._lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            seq = self._seq
+            self._phase = phase
+            ep = self._epoch
+        st = AgentState.from_si(
+            sysid=self.config.sysid,
+            seq=seq,
+            time_s=self._clock() if time_s is None else time_s,
+            lat=lat, lon=lon, alt=alt, vn=vn, ve=ve, vd=vd,
+            phase=phase,
+            epoch=ep.epoch if epoch is None else epoch,
+            command=ep.command if command is None else command,
+            flags=flags,
+        )  # fmt: skip
+        self._put(self._pub_state, st.encode(self._signer))
+        return st
+
+    def publish_event(self, code: int, text: str = "", value: int = 0) -> None:
+        """Publish an event (phase change, warning...) on ``.../event/<sysid>``."""
+        with self._lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            seq, phase, epoch = self._seq, self._phase, self._epoch.epoch
+        ev = Event(self.config.sysid, code, phase, epoch, seq, self._now_ms(), value, text)
+        self._put(self._pub_event, ev.encode(self._signer))
+
+    def publish_status(self, **fields: Any) -> Status:
+        """Sign and publish our health (:meth:`protocol.messages.Status.from_si` fields, less
+        sysid/seq/time_s/phase/rejected/clock_*, which the link fills in); return what was sent."""
+        with self._lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            seq, phase = self._seq, self._phase
+        worst = max(self.clock_offsets().items(), key=lambda kv: abs(kv[1]), default=None)
+        st = Status.from_si(
+            sysid=self.config.sysid, seq=seq, time_s=self._clock(), phase=phase, rejected=self.rejected(),
+            clock_offset=None if worst is None else worst[1], clock_peer=0 if worst is None else worst[0],
+            **fields,
+        )
+        self._put(self._pub_status, st.encode(self._signer))
+        return st
+
+    def service(self) -> None:
+        """Send pending acks and clock warnings (called by :meth:`publish_state`; call it if
+        you do not publish)."""
+        with self._lock:
+            pending = list(self._pending_acks)
+            self._pending_acks.clear()
+        for p in pending:
+            self._send_ack(p.cmd, p.result, p.agent_epoch)
+        self._clock_warnings()
+
+    def clock_offsets(self) -> dict[int, float]:
+        """Each peer's clock minus ours, seconds, as estimated from its states (see
+        :class:`protocol.freshness.Freshness`); a peer refused for its offset is absent."""
+        with self._lock:
+            offs = self._rx.freshness.offsets()
+        return {s: o * 1e-3 for s, o in offs.items() if s != self.config.sysid}
+
+    def _clock_warnings(self) -> None:
+        """Warn (log and event, each peer at most every ``_CLOCK_WARN_EVERY_S``) of a peer
+        whose clock is past the warning threshold, or refused past the limit."""
+        cfg = self.config
+        with self._lock:
+            offs = self._rx.freshness.offsets()
+            refused = self._rx.freshness.clock_refusals()
+        t = time.monotonic()
+        out: list[tuple[str, float]] = []
+        for sysid in sorted(set(offs) | set(refused)):
+            n, x = refused.get(sysid, (0, 0.0))
+            told_t, told_n = self._clock_told.get(sysid, (-1e9, 0))
+            if t - told_t < _CLOCK_WARN_EVERY_S:
+                continue
+            if n > told_n:
+                text = f"peer {sysid} clock {x * 1e-3:+.1f}s: refused"
+                log.warning("peer %d: clock %+.1f s from ours, beyond peers.max_clock_offset = %g s: its states "
+                            "are refused (%d so far)", sysid, x * 1e-3, cfg.max_clock_offset_s, n)
+                out.append((text, x))
+            elif sysid in offs and abs(offs[sysid]) > cfg.warn_clock_offset_s * 1000:
+                text = f"peer {sysid} clock {offs[sysid] * 1e-3:+.1f}s"
+                log.warning("peer %d: clock %+.2f s from ours (accepted: offset estimated; warning above %g s)",
+                            sysid, offs[sysid] * 1e-3, cfg.warn_clock_offset_s)
+                out.append((text, offs[sysid]))
+            else:
+                continue
+            self._clock_told[sysid] = (t, n)
+        for text, x in out:
+            with self._lock:
+                self._extra["clock_warnings"] += 1
+            self.publish_event(EventCode.WARNING, text[:32], _clamp_i32(round(x)))
+
+    def ack(self, cmd: OperatorCommand, result: AckResult = AckResult.ACCEPTED) -> None:
+        """Ack ``cmd`` now (for ``auto_ack=False``: after the phase manager decided)."""
+        with self._lock:
+            agent_epoch = self._epoch.epoch
+            self._decision = (cmd.epoch, AckResult(result))
+        self._send_ack(cmd, result, agent_epoch)
+
+    def view(self, now: float | None = None) -> dict[int, PeerEntry]:
+        """The team as last heard: sysid -> entry, only peers whose state is fresh.
+
+        ``now`` (UNIX s, the link's clock by default) sets the ages, each on the peer's clock
+        corrected by its estimated offset (:meth:`clock_offsets`); a peer whose last state
+        is older than ``stale_s``, or whose token left, is absent. Our own sysid is absent.
+        """
+        now = self._clock() if now is None else now
+        with self._lock:
+            items = list(self._peers.items())
+            alive = set(self._alive)
+            offs = self._rx.freshness.offsets()
+        out: dict[int, PeerEntry] = {}
+        for sysid, (st, rx) in items:
+            # On the peer's clock brought to ours: its delay beyond the least one seen.
+            age = now - (st.time_ms - offs.get(sysid, 0.0)) * 1e-3
+            if age <= self.config.stale_s:
+                out[sysid] = PeerEntry(st, age, sysid in alive, rx)
+        return out
+
+    def members(self) -> frozenset[int]:
+        """Sysids whose liveliness token is present (unauthenticated: a hint, see module doc)."""
+        with self._lock:
+            return frozenset(self._alive)
+
+    def take_membership_events(self) -> list[MembershipEvent]:
+        """Join/leave events since the last call, oldest first."""
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+        return out
+
+    def take_commands(self) -> list[OperatorCommand]:
+        """Operator commands that advanced our epoch since the last call, oldest first."""
+        with self._lock:
+            out = list(self._commands)
+            self._commands.clear()
+        return out
+
+    def epoch_info(self) -> EpochInfo:
+        """The highest authenticated epoch seen (from the operator or a peer) and its command."""
+        with self._lock:
+            return self._epoch
+
+    def counters(self) -> dict[str, int]:
+        """Rejections per reason (decode, auth, foreign, future, stale, replay) and traffic.
+
+        Extra keys: accepted, sent, send_errors, joins, leaves, commands, acks_sent, ignored
+        (authenticated commands addressed to another agent), callback_errors (bugs caught),
+        clock_refused (states refused for a clock offset beyond the limit; also in future or
+        stale), clock_warnings (warnings sent), clock_resyncs (estimates restarted: a jump).
+        """
+        with self._lock:
+            out = self._rx.rejected()
+            out["accepted"] = self._rx.accepted
+            out.update(self._extra)
+            out["clock_refused"] = sum(n for n, _ in self._rx.freshness.clock_refusals().values())
+            out["clock_resyncs"] = self._rx.freshness.resyncs
+        return out
+
+    def rejected(self) -> dict[str, int]:
+        """Only the rejection counters, keyed as the report's ``rejected`` section."""
+        c = self.counters()
+        return {r: c[r] for r in REASONS}
+
+    # ------------------------------------------------------------------ zenoh callbacks
+    def _on_state(self, sample: Any) -> None:
+        self._guard(self._handle_state, sample)
+
+    def _handle_state(self, sample: Any) -> None:
+        now = self._clock()
+        data = _payload(sample)
+        key = str(sample.key_expr)
+        with self._lock:
+            msg = self._accept(data, now, key)
+            if msg is None:
+                return
+            if not isinstance(msg, AgentState) or _key_sysid(key) != msg.sysid:
+                # Authenticated but on the wrong key: a confused or hostile key holder.
+                self._reject(CodecError("decode", f"{type(msg).__name__} on {key}"))
+                return
+            if msg.sysid == self.config.sysid:
+                self._reject(CodecError("foreign", f"another agent claims our sysid {msg.sysid}"))
+                return
+            self._peers[msg.sysid] = (msg, now)
+            if msg.epoch > self._epoch.epoch and msg.command != CommandCode.NONE:
+                # We missed the command (or joined late): follow the authenticated peer.
+                self._epoch = EpochInfo(msg.epoch, CommandCode(msg.command), msg.sysid, "peer", now)
+                log.info("epoch %d (%s) adopted from peer %d", msg.epoch, self._epoch.command.name,
+                         msg.sysid)  # fmt: skip
+
+    def _on_command(self, sample: Any) -> None:
+        self._guard(self._handle_command, sample)
+
+    def _handle_command(self, sample: Any) -> None:
+        now = self._clock()
+        data = _payload(sample)
+        with self._lock:
+            msg = self._accept(data, now, str(sample.key_expr))
+            if msg is None:
+                return
+            if not isinstance(msg, OperatorCommand):
+                self._reject(CodecError("decode", f"{type(msg).__name__} on the command key"))
+                return
+            if msg.target not in (0, self.config.sysid):
+                self._extra["ignored"] += 1
+                return
+            self._extra["commands"] += 1
+            advances = msg.epoch > self._epoch.epoch
+            if advances:
+                self._epoch = EpochInfo(msg.epoch, CommandCode(msg.code), msg.sender, "operator", now)
+                self._commands.append(msg)
+                result = AckResult.ACCEPTED
+                log.info("command %s epoch %d from %d", self._epoch.command.name, msg.epoch,
+                         msg.sender)  # fmt: skip
+            elif msg.epoch == self._epoch.epoch:
+                # A resend, or we already followed a peer into it: repeat the daemon's decision.
+                last_epoch, last_result = self._decision
+                result = last_result if last_epoch == msg.epoch else AckResult.ACCEPTED
+            else:
+                result = AckResult.OUTDATED
+            # Duplicates and outdated commands need no decision: always answered. A command
+            # that advances the epoch waits for the daemon's ack() unless auto_ack.
+            if self.config.auto_ack or not advances:
+                self._pending_acks.append(_Pending(msg, result, self._epoch.epoch))
+
+    def _on_alive(self, sample: Any) -> None:
+        self._guard(self._handle_alive, sample)
+
+    def _handle_alive(self, sample: Any) -> None:
+        import zenoh
+
+        now = self._clock()
+        try:
+            sysid = keyspace.sysid_of(str(sample.key_expr))
+        except KeyspaceError:
+            return
+        if sysid == self.config.sysid:
+            return
+        team = self.config.team
+        if team is not None and sysid not in team:
+            return  # tokens are unauthenticated; outsiders' are not even worth an event
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                if sysid in self._alive:
+                    self._alive.discard(sysid)
+                    # A graceful leave: drop the entry now rather than waiting for staleness.
+                    self._peers.pop(sysid, None)
+                    self._extra["leaves"] += 1
+                    self._events.append(MembershipEvent("leave", sysid, now))
+            elif sysid not in self._alive:
+                self._alive.add(sysid)
+                self._extra["joins"] += 1
+                self._events.append(MembershipEvent("join", sysid, now))
+
+    # ------------------------------------------------------------------ helpers
+    def _guard(self, handler: Callable[[Any], None], sample: Any) -> None:
+        """Run a callback body; a bug in it must not kill Zenoh's thread or the daemon."""
+        try:
+            handler(sample)
+        except Exception:
+            with self._lock:
+                self._extra["callback_errors"] += 1
+            log.exception("peer link callback failed on %s", getattr(sample, "key_expr", "?"))
+
+    def _accept(self, data: bytes | None, now: float, key: str) -> Any | None:
+        """Receiver.accept under the lock; None (counted, logged) on refusal."""
+        if data is None:
+            self._reject(CodecError("decode", f"unreadable payload on {key}"))
+            return None
+        try:
+            return self._rx.accept(data, round(now * 1000))
+        except CodecError as e:
+            self._log_reject(e, key)
+            return None
+
+    def _reject(self, e: CodecError) -> None:
+        self._rx.count(e.reason)
+        self._log_reject(e, "")
+
+    def _log_reject(self, e: CodecError, key: str) -> None:
+        t = time.monotonic()
+        if t - self._last_log.get(e.reason, -1e9) >= _LOG_EVERY_S:
+            self._last_log[e.reason] = t
+            log.warning("dropped %s message %s(%s); counted, further ones logged at debug",
+                        e.reason, key, e.detail)  # fmt: skip
+        else:
+            log.debug("dropped %s %s (%s)", e.reason, key, e.detail)
+
+    def _send_ack(self, cmd: OperatorCommand, result: AckResult, agent_epoch: int) -> None:
+        with self._lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            seq, phase = self._seq, self._phase
+        a = Ack(
+            sysid=self.config.sysid, code=cmd.code, result=result, phase=phase,
+            cmd_sender=cmd.sender, epoch=cmd.epoch, agent_epoch=agent_epoch, seq=seq,
+            cmd_seq=cmd.seq, time_ms=self._now_ms(),
+        )  # fmt: skip
+        if self._put(self._pub_ack, a.encode(self._signer)):
+            with self._lock:
+                self._extra["acks_sent"] += 1
+
+    def _put(self, publisher: Any, payload: bytes) -> bool:
+        if publisher is None:
+            with self._lock:
+                self._extra["send_errors"] += 1
+            return False
+        try:
+            publisher.put(payload)
+        except Exception as e:  # session closed under us, etc.: count, log, carry on
+            with self._lock:
+                self._extra["send_errors"] += 1
+            log.debug("put failed: %s", e)
+            return False
+        with self._lock:
+            self._extra["sent"] += 1
+        return True
+
+    def _now_ms(self) -> int:
+        return round(self._clock() * 1000)
+
+
+def _payload(sample: Any) -> bytes | None:
+    try:
+        return sample.payload.to_bytes()
+    except Exception:
+        return None
+
+
+def _key_sysid(key: str) -> int:
+    try:
+        return keyspace.sysid_of(key)
+    except KeyspaceError:
+        return -1
+
+
+def _clamp_i32(v: int) -> int:
+    return max(-(2**31), min(2**31 - 1, v))
+
+
+def team_of(sysids: Iterable[int]) -> frozenset[int]:
+    """Convenience: a team set for :class:`PeerLinkConfig`."""
+    return frozenset(int(s) for s in sysids)

@@ -1,0 +1,331 @@
+"""One agent's whole decision per tick: phase manager -> controller -> anti-collision -> commands.
+
+Pure: the daemon (real MAVLink and Zenoh) and the lockstep simulator (in-process vehicles and
+an in-memory bus) both call ``AgentCore.step`` with the time and the states, and carry out the
+MAVLink commands it returns. Nothing here opens a socket or reads a clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from onboard.agent.phases import (
+    Decision,
+    Flag,
+    Kinematics,
+    OperatorCommand,
+    PeerState,
+    Phase,
+    PhaseManager,
+    extrapolated,
+    live_peers,
+)
+from onboard.law import coordination as co
+from onboard.law.anticollision import avoidance_acceleration
+from onboard.law.commands import CommandBudget, GuidedCommand, TurnEfficiency, acceleration_to_command
+from onboard.law.wind import WindEstimator, ground_speed
+from onboard.mission import Mission
+
+# MAVLink numbers the core speaks (ArduPlane's; see docs/design.md).
+CMD_DO_SET_MODE = 176
+CMD_DO_REPOSITION = 192
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_GUIDED_CHANGE_SPEED = 43000
+CMD_GUIDED_CHANGE_ALTITUDE = 43001
+CMD_GUIDED_CHANGE_HEADING = 43002
+FRAME_GLOBAL_INT = 5  # altitudes AMSL
+MODE_GUIDED = 15
+MODE_LOITER = 12
+MODE_RTL = 11
+MODE_TAKEOFF = 13
+
+
+@dataclass(frozen=True, slots=True)
+class MavCommand:
+    """A MAVLink command to put on the autopilot link (COMMAND_INT when ``is_int``)."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    is_int: bool = False
+    frame: int = FRAME_GLOBAL_INT
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeTarget:
+    """SET_ATTITUDE_TARGET forcing the roll only (rad, positive right wing down).
+
+    ArduPlane GUIDED flies a forced roll for 3 s after the last one, with TECS still on pitch
+    and throttle (the GUIDED_CHANGE_SPEED/ALTITUDE setpoints), so it is sent every tick.
+    """
+
+    roll: float
+
+
+Action = MavCommand | AttitudeTarget
+
+
+def set_mode(mode: int) -> MavCommand:
+    return MavCommand(CMD_DO_SET_MODE, (1.0, float(mode), 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+@dataclass(frozen=True, slots=True)
+class OwnState:
+    """The agent's own state from its autopilot's telemetry (ENU about the mission origin)."""
+
+    t: float  # the autopilot's UNIX time, s
+    pos: tuple[float, float, float]
+    vel: tuple[float, float, float]
+    airspeed: float
+    mode: int
+    armed: bool
+    position_valid: bool = True
+    flying: bool = True
+    # Optional, for the wind (onboard/law/wind.py); without either the core flies as in calm air.
+    # heading: true heading of the airframe, rad clockwise from north (MAVLink ATTITUDE.yaw):
+    #   with the airspeed it gives the air velocity, and ground minus air velocity the wind.
+    # wind: the autopilot's own wind estimate, (east, north) m/s of where the air mass goes
+    #   (ArduPilot's WIND message gives speed and the direction it blows FROM, deg:
+    #   east = -speed·sin(dir), north = -speed·cos(dir); onboard.law.wind.wind_from_meteo);
+    #   used instead of the heading when given.
+    heading: float | None = None
+    wind: tuple[float, float] | None = None
+    roll: float | None = None  # rad, positive right wing down (ATTITUDE.roll): the turn efficiency
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    decision: Decision
+    acc: np.ndarray  # coordination + anti-collision, ENU m/s²
+    avoid: np.ndarray  # the anti-collision part
+    command: GuidedCommand | None
+    actions: tuple[Action, ...]
+    commanding: bool  # False while the core holds off (Phase 0, not in GUIDED)
+    turn_eff: float = 1.0  # the TurnEfficiency estimate the roll was asked with
+
+
+@dataclass
+class TakeoffSequencer:
+    """Phase 0 by the autopilot's own procedure: TAKEOFF mode, arm, climb, GUIDED to WP0."""
+
+    mission: Mission
+    sysid: int
+    retry_s: float = 1.5
+    # Within this of its layer the climb is over. Nearer than the layers' spacing: an aircraft
+    # heading for WP0 below its layer would cross the layer of one already circling there.
+    climb_margin: float = 3.0
+    min_climb: float = 20.0  # m: below this the climb is not over, whatever the autopilot's TKOFF_ALT
+    level_s: float = 3.0  # s of level flight above min_climb: the autopilot's TKOFF_ALT is reached
+    wp0_radius: float = 20.0
+    state: str = "wait_position"
+    _last_try: float = -math.inf
+    _repositioned: bool = False  # DO_REPOSITION to WP0 sent at least once
+    _slowed: bool = False  # the airspeed is down to V0 after the full-throttle climb
+    _level_since: float | None = None
+
+    def step(self, now: float, own: OwnState) -> tuple[list[MavCommand], bool]:
+        """Commands to send now, and whether Phase 0 is over (the aircraft is at WP0)."""
+        m = self.mission
+        layer = m.altitude_of(self.sysid)
+        if self.state == "wait_position":
+            if not own.position_valid:
+                return [], False
+            # Already airborne (a daemon restarted in flight): straight to WP0.
+            self.state = "goto_wp0" if own.armed and own.flying and own.pos[2] > 10.0 else "takeoff"
+        retry = now - self._last_try >= self.retry_s
+        out: list[MavCommand] = []
+        if self.state == "takeoff":
+            if own.armed and own.mode == MODE_TAKEOFF:
+                self.state = "climb"
+            elif retry:
+                self._last_try = now
+                if own.mode != MODE_TAKEOFF:
+                    out.append(set_mode(MODE_TAKEOFF))
+                else:
+                    out.append(MavCommand(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)))
+        if self.state == "climb":
+            # TAKEOFF climbs to the autopilot's TKOFF_ALT, which may sit below our layer: once
+            # it levels off there, go on (DO_REPOSITION then takes the aircraft to its layer).
+            level = own.pos[2] >= self.min_climb and abs(own.vel[2]) < 0.5
+            self._level_since = (self._level_since if self._level_since is not None else now) if level else None
+            levelled = self._level_since is not None and now - self._level_since >= self.level_s
+            if own.pos[2] >= layer - self.climb_margin or levelled:
+                self.state = "goto_wp0"
+                retry = True
+        if self.state == "goto_wp0":
+            wp0 = m.waiting.wp0
+            if own.mode == MODE_GUIDED and self._repositioned and not self._slowed and retry:
+                # TAKEOFF climbs at full throttle and the reposition loiters at the cruise speed:
+                # ArduPlane reached WP0 at 26-27 m/s, and its circle overshot by 170 m. Arrive at V0.
+                self._last_try = now
+                self._slowed = own.airspeed <= m.V0 + 2.0
+                out.append(MavCommand(CMD_GUIDED_CHANGE_SPEED, (0.0, m.V0, 0.0, 0, 0, 0, 0)))
+            if own.mode == MODE_GUIDED and self._repositioned:
+                # The autopilot circles WP0 at R0 once there: arriving on that circle is arriving.
+                reach = m.waiting.R0 + self.wp0_radius
+                if math.hypot(own.pos[0] - wp0.east, own.pos[1] - wp0.north) <= reach:
+                    self.state = "done"
+            elif retry:
+                self._last_try = now
+                self._repositioned = True
+                lat, lon, _ = m.origin.to_geodetic(wp0.east, wp0.north, 0.0)
+                ccw = 1.0 if m.waiting.direction > 0 else 0.0
+                out.append(MavCommand(
+                    CMD_DO_REPOSITION, (-1.0, 1.0, m.waiting.R0, ccw, lat, lon, m.origin.alt + layer),
+                    is_int=True, frame=FRAME_GLOBAL_INT,
+                ))
+        return out, self.state == "done"
+
+
+@dataclass
+class AgentCore:
+    """The daemon's core for one agent, also run verbatim by the lockstep simulator."""
+
+    mission: Mission
+    sysid: int
+    manager: PhaseManager = field(init=False)
+    sequencer: TakeoffSequencer = field(init=False)
+    budget: CommandBudget = field(init=False)
+    wind: WindEstimator = field(init=False)
+    turn: TurnEfficiency = field(init=False)
+    _last_mode: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.sysid not in self.mission.team.sysids:
+            raise ValueError(f"sysid {self.sysid} is not in team.sysids {list(self.mission.team.sysids)}")
+        self.manager = PhaseManager(self.mission, self.sysid)
+        self.sequencer = TakeoffSequencer(self.mission, self.sysid)
+        self.budget = CommandBudget(self.mission.autopilot)
+        self.wind = WindEstimator(tau=self.mission.wind.filter_s)
+        self.turn = TurnEfficiency()
+
+    def step(
+        self, now: float, own: OwnState, peers: list[PeerState],
+        command: OperatorCommand | None = None,
+    ) -> Tick:
+        m = self.mission
+        actions: list[Action] = []
+        takeoff_done = False
+        if self.manager.phase == Phase.TAKEOFF:
+            acts, takeoff_done = self.sequencer.step(now, own)
+            actions.extend(acts)
+        if own.mode != self._last_mode:
+            self.budget.reset()  # a mode change clears ArduPlane's GUIDED overrides
+            self._last_mode = own.mode
+        w = self.wind.update(now, own.vel, own.airspeed, own.heading, own.wind, own.flying)
+        by_roll = m.autopilot.lateral == "roll"
+        # With the roll forced, the turn is judged on the air velocity's course (ground velocity
+        # less the wind estimate), not on the nose: ArduPlane's airframe slips in a turn, and its
+        # heading swings with every roll change (adverse yaw), which fed back into the roll asked.
+        air = (own.vel[0] - w[0], own.vel[1] - w[1], own.vel[2]) if self.wind.valid else own.vel
+        air_course = math.atan2(air[0], air[1]) if math.hypot(air[0], air[1]) >= 3.0 else None
+        self.turn.update(now, air_course if by_roll else own.heading, own.roll, own.airspeed, own.flying)
+        V0 = self._nominal_speed()
+        self.manager.ground_speed = V0
+        kin = Kinematics(own.pos, own.vel)
+        d = self.manager.step(now, kin, peers, command, takeoff_done)
+        zero = np.zeros(2)
+        if d.phase == Phase.TAKEOFF or own.mode != MODE_GUIDED or not own.position_valid:
+            # Not ours to fly: Phase 0 is the autopilot's, and a pilot's or a failsafe's mode
+            # change is respected rather than fought.
+            flags = int(d.flags | (Flag.HOLD if d.phase != Phase.TAKEOFF else 0))
+            if flags != d.flags:
+                d = replace(d, flags=flags)
+            return Tick(d, zero, zero, None, tuple(actions), False, self.turn.value)
+
+        s = d.setting
+        k = s.members.index(self.sysid)
+        K = co.pattern_gains(s.M, m.gains.K_pattern)
+        constraint = None
+        if s.constraint is not None:
+            constraint = (s.members.index(s.constraint[0]), s.constraint[1])
+        # The phase manager's polar state and p_m are those of this very team and VL.
+        acc = co.accelerations(
+            d.team_pos, d.team_vel, d.vl.pos, d.vl.vel, d.vl.acc, M=s.M, K=K, r0=s.r0,
+            omega0=s.omega0, gains=m.gains, constraint=constraint, simplified=m.gains.simplified,
+            agents=[k], polar_state=d.polar, p=d.order,
+        )[0]
+        if s.omega0 != 0.0:
+            if m.gains.simplified:
+                acc = _turn_feedforward(acc, d.team_pos[k] - d.vl.pos, d.team_vel[k] - d.vl.vel, s.omega0)
+            acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
+                             V0, m.autopilot.tau_course)
+        if d.peer_pos is not None:
+            others, others_vel = d.peer_pos, d.peer_vel
+        else:
+            live = live_peers(peers, self.sysid, m.peers.timeout)
+            others = np.array([extrapolated(p) for p in live])
+            others_vel = np.array([p.kin.vel for p in live])
+        sf = m.safety
+        avoid = (
+            avoidance_acceleration(own.pos, others, sf.radius, sf.gain, vertical_margin=sf.vertical_margin,
+                                   own_vel=own.vel, others_vel=others_vel, horizon=sf.horizon_s)
+            if len(others) else zero
+        )
+        total = acc + avoid
+        cmd = acceleration_to_command(
+            total, air if by_roll else own.vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope,
+            m.autopilot, None if by_roll else own.heading, self.turn.value,
+        )
+        for kind in self.budget.due(cmd, now, course=not by_roll):
+            actions.append(guided_command(kind, cmd))
+        if by_roll:
+            actions.append(AttitudeTarget(cmd.roll))
+        return Tick(d, total, avoid, cmd, tuple(actions), True, self.turn.value)
+
+    def _nominal_speed(self) -> float:
+        """Table I's V0 for the estimated wind: on every course its airspeed keeps the
+        mission's margin inside the envelope (onboard/law/wind.py); the mission's V0 in calm air."""
+        m = self.mission
+        if not m.wind.adapt_speed or not self.wind.valid:
+            return m.V0
+        e = m.envelope
+        return ground_speed(m.V0, self.wind.speed, e.airspeed_min, e.airspeed_max, m.wind.airspeed_margin)
+
+
+def _turn_feedforward(acc: np.ndarray, rel: np.ndarray, vrel: np.ndarray, omega0: float) -> np.ndarray:
+    """The circling feedforward of the simplified law, -|X_k'|·omega0 along e_r (Section IV-B),
+    asked as a turn at omega0 instead: omega0 x X_k', normal to the velocity.
+
+    On the circle the two are the same vector. Off it, the radial one has a component along the
+    velocity, which a fixed wing can only fly as a change of airspeed: on ArduPlane, whose radius
+    breathes by +-1.5 m in every roll, each inward swing of 6 deg asked for +0.7 m/s² along the
+    track (+2 m/s of airspeed) and the aircraft sped up to 20-23 m/s on a 60 m circle flown at
+    15 m/s. The turn at omega0 asks nothing along the track.
+    """
+    r = float(np.hypot(rel[0], rel[1]))
+    if r < 1e-6:
+        return acc
+    speed = float(np.hypot(vrel[0], vrel[1]))
+    radial = -speed * omega0 * rel / r
+    turn = omega0 * np.array([-vrel[1], vrel[0]])
+    return acc - radial + turn
+
+
+def _turn_back(acc: np.ndarray, rel: np.ndarray, vrel: np.ndarray, omega0: float, V0: float,
+               tau: float) -> np.ndarray:
+    """An agent circling the wrong way round cannot brake through zero as the double integrator
+    of law (3) would: ask for the tangent in the circling direction instead, which turns it."""
+    if (rel[0] * vrel[1] - rel[1] * vrel[0]) * omega0 >= 0.0:
+        return acc
+    r = float(np.hypot(rel[0], rel[1]))
+    if r < 1e-6:
+        return acc
+    sgn = 1.0 if omega0 > 0 else -1.0
+    tangent = sgn * np.array([-rel[1], rel[0]]) / r
+    return (V0 * tangent - vrel) / tau
+
+
+def guided_command(kind: str, cmd: GuidedCommand) -> MavCommand:
+    """ArduPlane's GUIDED_CHANGE_* for one kind of setpoint (altitude AMSL, rate 0)."""
+    if kind == "airspeed":
+        return MavCommand(CMD_GUIDED_CHANGE_SPEED, (0.0, cmd.airspeed, 0.0, 0, 0, 0, 0))
+    if kind == "course":
+        kind_p1 = 1.0 if cmd.heading else 0.0  # 1 = the airframe's heading, 0 = course over ground
+        return MavCommand(CMD_GUIDED_CHANGE_HEADING,
+                          (kind_p1, cmd.course_deg % 360.0, cmd.lateral_accel, 0, 0, 0, 0))
+    # docs/design.md: a nonzero rate only creeps on ArduPlane; 0 climbs at the TECS limit.
+    return MavCommand(CMD_GUIDED_CHANGE_ALTITUDE, (0.0, 0.0, 0.0, 0, 0, 0, cmd.altitude),
+                      is_int=True, frame=FRAME_GLOBAL_INT)

@@ -1,0 +1,284 @@
+"""The daemon's failsafes with real processes: one stub vehicle at 10x, one `vl-onboard` flying it.
+
+A daemon alone in its team flies phase 1 by itself (circling the beacon as a team of one), so
+each test starts from the same place: the aircraft in GUIDED, the daemon in phase 1. Then:
+SIGTERM (the daemon parks it in LOITER), SIGKILL (the autopilot's own GCS failsafe, fed until
+then by the daemon's heartbeats, brings it home), the telemetry link cut (the daemon stops
+talking, then resumes), the GPS fix lost (the daemon hands over to LOITER).
+
+Everything is read from the stub (its autopilot's mode and failsafe state, what its MAVLink
+side received) and from the daemon's events log; waits poll conditions, never sleep blind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from support import wait_until
+
+from onboard.mission import load
+from protocol.keys import write_key_file
+from protocol.shared.zenoh_session import loopback_config_text
+from sitl.autopilot import Mode
+from sitl.faults import FaultPlan
+from sitl.mavlink_server import Swarm, SwarmThread, start_in_thread
+from sitl.ports import free_ports
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[3]
+MISSION = ROOT / "examples" / "paper.toml"
+SPEEDUP = 10.0
+GUIDED_CHANGE = (43000, 43001, 43002)
+# ArduPlane's GCS failsafe as the README has operators set it: heartbeats from MAV_GCS_SYSID
+# (the daemon's --gcs-sysid, 255) feed it; FS_LONG_TIMEOUT s without one -> FS_LONG_ACTN 1, RTL.
+FAILSAFE_PARAMS = {"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1, "FS_LONG_TIMEOUT": 5.0, "MAV_GCS_SYSID": 255}
+
+
+class Flight:
+    """One stub vehicle (sysid 1) and one daemon flying it."""
+
+    def __init__(self, tmp: Path, params: dict[str, float] | None = None) -> None:
+        self.tmp = tmp
+        self.faults = FaultPlan()
+        base = free_ports(1)[0]
+        self.h: SwarmThread = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, faults=self.faults,
+                                                    params=params or {}))
+        self.v = self.h.swarm.vehicle(1)
+        key = tmp / "swarm.key"
+        write_key_file(key)
+        conf = tmp / "zenoh.json5"
+        self.endpoint = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+        conf.write_text(loopback_config_text([self.endpoint], []))
+        self.key = key
+        self.logs = tmp / "logs"
+        self.out = tmp / "daemon.out"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION),
+             "--mavlink", f"tcp:127.0.0.1:{base}", "--sysid", "1", "--key-file", str(key),
+             "--zenoh-config", str(conf), "--log-dir", str(self.logs)],
+            stdout=self.out.open("w"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+
+    # ---------------------------------------------------------------- reading the stub and the logs
+    def call(self, fn: Callable[[], object]) -> object:
+        return self.h.call(fn)
+
+    @property
+    def now(self) -> float:
+        return self.h.swarm.now
+
+    def mode(self) -> int:
+        return int(self.v.ap.mode)
+
+    def guided_commands(self) -> int:
+        return self.call(lambda: sum(self.v.stats.commands.get(c, 0) for c in GUIDED_CHANGE))
+
+    def events(self) -> list[str]:
+        f = self.logs / "events-1.jsonl"
+        if not f.exists():
+            return []
+        return [json.loads(ln)["text"] for ln in f.read_text().splitlines() if ln.endswith("}")]
+
+    def alive(self) -> None:
+        if self.proc.poll() is not None:
+            pytest.fail(f"vl-onboard exited with {self.proc.returncode}:\n{self.out.read_text()[-3000:]}")
+
+    def wait(self, cond: Callable[[], bool], sim_s: float, what: str, daemon: bool = True) -> None:
+        """Wait at most ``sim_s`` simulated seconds (plus a wall margin for a loaded machine)."""
+        wait_until(cond, sim_s / SPEEDUP + 5.0, what, check=self.alive if daemon else lambda: None)
+
+    def in_phase_1(self) -> None:
+        # Take-off (settle, arm, climb) and the leg to WP0 take about 45 simulated seconds.
+        self.wait(lambda: self.mode() == Mode.GUIDED and "phase 0 -> 1: at WP0" in self.events(), 120,
+                  "GUIDED in phase 1")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+        self.h.stop()
+
+
+@pytest.fixture
+def flight(tmp_path: Path) -> Iterator[Flight]:
+    f = Flight(tmp_path)
+    try:
+        yield f
+    finally:
+        f.close()
+
+
+@pytest.fixture
+def flight_with_gcs_failsafe(tmp_path: Path) -> Iterator[Flight]:
+    f = Flight(tmp_path, params=FAILSAFE_PARAMS)
+    try:
+        yield f
+    finally:
+        f.close()
+
+
+def test_sigterm_leaves_the_aircraft_in_loiter(flight: Flight) -> None:
+    flight.in_phase_1()
+    flight.proc.send_signal(signal.SIGTERM)
+    assert flight.proc.wait(timeout=5) == 0, flight.out.read_text()[-2000:]
+    assert flight.mode() == Mode.LOITER
+    assert "daemon stopping: LOITER" in flight.events()
+    summary = json.loads((flight.logs / "daemon-1.json").read_text())
+    assert summary["ticks"] > 100 and summary["phases"][-1][0] == 1
+
+
+def test_sigkill_brings_the_aircraft_home_through_the_gcs_failsafe(flight_with_gcs_failsafe: Flight) -> None:
+    f = flight_with_gcs_failsafe
+    ap = f.v.ap
+    timeout = FAILSAFE_PARAMS["FS_LONG_TIMEOUT"]
+    f.in_phase_1()
+    # Control: with the daemon alive, three failsafe timeouts pass without the failsafe.
+    t0 = f.now
+    hb0 = f.call(lambda: f.v.stats.received_by_type.get("HEARTBEAT", 0))
+    f.wait(lambda: ap.failsafe or f.mode() != Mode.GUIDED or f.now >= t0 + 3 * timeout, 3 * timeout,
+           "three failsafe timeouts")
+    assert not ap.failsafe and f.mode() == Mode.GUIDED
+    heartbeats = f.call(lambda: f.v.stats.received_by_type.get("HEARTBEAT", 0)) - hb0
+    assert heartbeats >= 3 * timeout * 0.8  # about 1 Hz of the autopilot's clock, from sysid 255
+
+    f.proc.kill()  # no clean-up, no LOITER: only the autopilot can save the aircraft now
+    f.proc.wait(5)
+    t_kill = f.now
+    f.wait(lambda: f.mode() == Mode.RTL, timeout + 2.0, "RTL from the GCS failsafe", daemon=False)
+    t_rtl, last_hb = f.call(lambda: (f.h.swarm.now, ap._gcs_last_seen))
+    assert ap.failsafe
+    assert last_hb >= t_kill - 1.5  # the daemon heartbeated until it died...
+    assert timeout <= t_rtl - last_hb <= timeout + 1.0  # ...and its silence, FS_LONG_TIMEOUT of it, is the trigger
+    assert t_rtl - t_kill <= timeout + 1.0
+
+
+def test_telemetry_lost_then_back(flight: Flight) -> None:
+    f = flight
+    f.in_phase_1()
+    stats = f.v.stats
+    f.call(lambda: f.faults.cut_link(1, at=f.h.swarm.now))
+    # telemetry_timeout is 2 s of wall clock (the autopilot's clock is what stopped).
+    wait_until(lambda: "telemetry lost: not commanding" in f.events(), 2.0 + 3.0, "telemetry lost", check=f.alive)
+    heard_before = f.call(lambda: sum(stats.dropped_in_by_type.values()))
+    cmds_before = f.guided_commands()
+    t = f.now
+    f.wait(lambda: f.now >= t + 2.0 * SPEEDUP, 2.5 * SPEEDUP, "2 s of wall clock with the link cut")
+    # Silence while deaf: no command and no heartbeat reached the (cut) link.
+    lost_in = f.call(lambda: dict(stats.dropped_in_by_type))
+    assert sum(lost_in.values()) == heard_before, f"sent while lost: {lost_in}"
+    assert f.mode() == Mode.GUIDED  # the GCS failsafe is off here: the aircraft flew on
+
+    f.call(lambda: f.faults.restore_link(1))
+    wait_until(lambda: "telemetry back" in f.events(), 5.0, "telemetry back", check=f.alive)
+    f.wait(lambda: f.guided_commands() > cmds_before + 3, 10.0, "GUIDED commands again")
+    assert f.mode() == Mode.GUIDED
+    refused = f.call(lambda: [k for k in stats.rejected if k.startswith("command 4300")])
+    assert not refused  # the setpoints after the loss are accepted: nothing stale or out of mode
+
+
+def test_gps_fix_lost_hands_over_to_loiter(flight: Flight) -> None:
+    f = flight
+    f.in_phase_1()
+    t_loss = f.now
+    f.call(lambda: f.faults.gps_loss(1, at=f.h.swarm.now, until=f.h.swarm.now + 10.0))
+    f.wait(lambda: f.mode() != Mode.GUIDED, 2.0, "LOITER after the GPS loss")
+    assert f.mode() == Mode.LOITER
+    assert f.now - t_loss <= 2.0 + 0.5  # the poll itself may lag a few simulated tenths
+    f.wait(lambda: "position invalid: LOITER" in f.events(), 2.0, "the event logged")
+    cmds = f.guided_commands()
+    # The fix comes back after 10 s: the daemon respects LOITER rather than fighting for GUIDED.
+    f.wait(lambda: f.now >= t_loss + 15.0, 15.0, "the fix back and 5 s more")
+    assert f.mode() == Mode.LOITER
+    assert f.guided_commands() == cmds
+
+
+def test_gcs_abort_rtl_reaches_the_autopilot(flight: Flight) -> None:
+    """`vl-gcs abort --rtl`, a process, through the real peer layer: the daemon acks and flies RTL."""
+    f = flight
+    f.in_phase_1()
+    gcs_conf = f.tmp / "gcs.json5"
+    gcs_conf.write_text(loopback_config_text([], [f.endpoint]))
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs.cli", "--zenoh-config", str(gcs_conf), "--key-file", str(f.key),
+         "--swarm", "paper", "abort", "--rtl", "--timeout", "10"],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    f.wait(lambda: f.mode() == Mode.RTL, 3.0, "RTL after abort --rtl")
+    assert "operator abort_rtl epoch 1" in f.events()
+    # The daemon no longer flies it: RTL is the autopilot's, and no GUIDED setpoint follows.
+    cmds = f.guided_commands()
+    t = f.now
+    f.wait(lambda: f.now >= t + 5.0, 5.0, "5 s in RTL")
+    assert f.mode() == Mode.RTL and f.guided_commands() == cmds
+
+
+def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(flight: Flight) -> None:
+    """The GCS failsafe off (ArduPlane's default): the forced roll lapses 3 s after the daemon
+    dies, and GUIDED goes back to loitering its guided point, WP0 at the aircraft's layer.
+    With the heading hold the daemon used before, the aircraft flew straight on (2.1 -> 4.5 km)."""
+    f = flight
+    f.in_phase_1()
+    f.proc.kill()
+    f.proc.wait(5)
+    t_kill = f.now
+    f.wait(lambda: f.now >= t_kill + 90.0, 95.0, "90 s after the kill", daemon=False)
+    assert f.mode() == Mode.GUIDED and not f.v.ap.failsafe
+    mission = load(MISSION)
+    lat, lon, alt = f.call(f.v.ap.truth)
+    e, n, _ = mission.origin.to_enu(lat, lon, alt)
+    w = mission.waiting
+    d = ((e - w.wp0.east) ** 2 + (n - w.wp0.north) ** 2) ** 0.5
+    assert d <= w.R0 + 25.0, f"{d:.0f} m from WP0 90 s after the daemon died"
+
+
+def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
+    """Any exception in the loop: LOITER is commanded and confirmed, then the error propagates
+    (vl-onboard prints one line and exits 3). In-process, so that the fault can be injected."""
+    import threading
+
+    from onboard.adapters.daemon import Daemon, DaemonConfig
+    from onboard.adapters.mavlink_link import LinkConfig
+    from protocol.shared.zenoh_session import ZenohSettings
+
+    base = free_ports(1)[0]
+    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP))
+    try:
+        conf = tmp_path / "zenoh.json5"
+        conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))
+        cfg = DaemonConfig(mission=load(MISSION), link=LinkConfig(f"tcp:127.0.0.1:{base}"),
+                           key=b"k" * 8 + bytes(range(24)), sysid=1, zenoh=ZenohSettings(config_file=str(conf)),
+                           log_dir=tmp_path / "logs")
+        d = Daemon(cfg)
+        failure: list[BaseException] = []
+
+        def fly() -> None:
+            try:
+                d.run()
+            except BaseException as e:  # what the test is about
+                failure.append(e)
+
+        th = threading.Thread(target=fly, daemon=True)
+        th.start()
+        v = h.swarm.vehicle(1)
+        wait_until(lambda: d.core is not None and d.core.manager.phase >= 1 and int(v.ap.mode) == Mode.GUIDED,
+                   140 / SPEEDUP + 10, "GUIDED in phase 1", check=lambda: None if th.is_alive() else pytest.fail(
+                       f"daemon stopped: {failure}"))
+
+        def broken(*a: object, **k: object) -> None:
+            raise ZeroDivisionError("injected")
+
+        d.core.step = broken  # type: ignore[method-assign]
+        th.join(15.0)
+        assert not th.is_alive() and failure and isinstance(failure[0], ZeroDivisionError)
+        assert int(v.ap.mode) == Mode.LOITER
+    finally:
+        h.stop()

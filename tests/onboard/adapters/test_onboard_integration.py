@@ -1,0 +1,166 @@
+"""The whole mission with real processes: 3 stub vehicles, 3 `vl-onboard` daemons, Zenoh on loopback.
+
+The stub vehicles speak MAVLink 2 over TCP, run 10 times faster than real time, and record the
+ground truth; each daemon is its own process with its own Zenoh config file (explicit loopback
+endpoints, multicast scouting off); the operator's `go` goes through the real peer layer.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from support import wait_until
+
+from onboard.mission import load
+from protocol.commander import Commander
+from protocol.freshness import FreshnessConfig
+from protocol.keys import write_key_file
+from protocol.messages import AckResult, CommandCode
+from protocol.shared.zenoh_session import ZenohSettings, loopback_config_text, open_session
+from sitl.mavlink_server import Swarm, start_in_thread
+from sitl.ports import free_ports
+from sitl.truth import TruthRecorder
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[3]
+MISSION = ROOT / "examples" / "paper.toml"
+SPEEDUP = 10.0
+N = 3
+
+
+class Team:
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.mission = load(MISSION)
+        base = free_ports(N, step=10)[0]
+        self.truth = TruthRecorder()
+        self.swarm = Swarm(N, base_port=base, speedup=SPEEDUP, truth=self.truth)
+        self.thread = start_in_thread(self.swarm)
+        self.key_file = tmp / "swarm.key"
+        write_key_file(self.key_file)
+        zports = free_ports(N)
+        self.endpoints = [f"tcp/127.0.0.1:{p}" for p in zports]
+        self.procs: dict[int, subprocess.Popen] = {}
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for i in range(N):
+            sysid = i + 1
+            conf = tmp / f"zenoh-{sysid}.json5"
+            others = [e for e in self.endpoints if e != self.endpoints[i]]
+            conf.write_text(loopback_config_text([self.endpoints[i]], others))
+            self.procs[sysid] = subprocess.Popen(
+                [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION), "--mavlink",
+                 f"tcp:127.0.0.1:{base + 10 * i}", "--sysid", str(sysid), "--key-file", str(self.key_file),
+                 "--zenoh-config", str(conf), "--log-dir", str(tmp / "logs")],
+                stdout=(tmp / f"d{sysid}.out").open("w"), stderr=subprocess.STDOUT, env=env, cwd=ROOT,
+            )
+        gcs = tmp / "gcs.json5"
+        gcs.write_text(loopback_config_text([], self.endpoints))
+        self.session = open_session(ZenohSettings(config_file=str(gcs)))
+        # The swarm's clock runs 10x: stamp commands in it, from the newest state heard.
+        self.cmd = Commander(self.session, self.mission.team.name, bytes.fromhex(self.key_file.read_text().strip()),
+                             clock=self._swarm_time,
+                             freshness=FreshnessConfig(stale_ms=10**9, future_ms=10**9))
+        self.cmd.__enter__()
+
+    def _swarm_time(self) -> float:
+        ts = [s.time_ms * 1e-3 for s in self.cmd.states().values()]
+        return max(ts) if ts else time.time()
+
+    def alive(self) -> None:
+        for sysid, p in self.procs.items():
+            if p.poll() is not None:
+                pytest.fail(f"vl-onboard {sysid} exited with {p.returncode}:\n" +
+                            (self.tmp / f"d{sysid}.out").read_text()[-3000:])
+
+    def phases(self) -> dict[int, int]:
+        return {k: s.phase for k, s in self.cmd.states().items()}
+
+    def close(self) -> None:
+        self.cmd.__exit__(None, None, None)
+        self.session.close()
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+        self.thread.stop()
+
+
+@pytest.fixture
+def team(tmp_path: Path) -> Iterator[Team]:
+    t = Team(tmp_path)
+    try:
+        yield t
+    finally:
+        t.close()
+
+
+def test_three_daemons_fly_the_mission_to_phase_4(team: Team) -> None:
+    m = team.mission
+    ready = 4  # Flag.READY
+    wait_until(lambda: len(team.phases()) == N and all(
+        s.phase == 1 and s.flags & ready for s in team.cmd.states().values()),
+        timeout=600 / SPEEDUP + 60, what="every agent ready in phase 1", check=team.alive)
+    res = team.cmd.send(CommandCode.GO, range(1, N + 1), timeout=10.0)
+    assert not res.missing and all(a.result == AckResult.ACCEPTED for a in res.acks.values())
+    wait_until(lambda: all(p == 4 for p in team.phases().values()) and len(team.phases()) == N,
+               timeout=900 / SPEEDUP + 60, what="every agent in phase 4", check=team.alive)
+    t4 = team.swarm.now
+    # Fly 60 s of the route, then stop every daemon as an operator would.
+    wait_until(lambda: team.swarm.now >= t4 + 60.0, timeout=60 / SPEEDUP + 30, what="60 s of phase 4",
+               check=team.alive)
+    for p in team.procs.values():
+        p.send_signal(signal.SIGTERM)
+    for sysid, p in team.procs.items():
+        assert p.wait(timeout=20) == 0, (team.tmp / f"d{sysid}.out").read_text()[-2000:]
+    # SIGTERM leaves each aircraft in LOITER, not on a heading hold that flies away.
+    assert [ap.mode for ap in team.swarm.autopilots] == [12] * N
+
+    logs = team.tmp / "logs"
+    for sysid in range(1, N + 1):
+        summary = json.loads((logs / f"daemon-{sysid}.json").read_text())
+        order = [p for p, _ in summary["phases"]]
+        assert order == [0, 1, 2, 3, 4], f"sysid {sysid} phases {summary['phases']}"
+        assert summary["ticks"] > 500
+        # Arming may be refused until the pre-arm checks pass; a GUIDED setpoint never should be.
+        assert set(summary["command_nacks"]) <= {"400"}, summary["command_nacks"]
+        # Nothing malformed, forged or replayed between honest daemons. States judged too old or
+        # early by 1 s of simulated time (100 ms of wall time at 10x on a loaded machine) may be.
+        rej = summary["rejected"]
+        assert rej["decode"] == rej["auth"] == rej["replay"] == rej["foreign"] == 0, rej
+        with (logs / f"ticks-{sysid}.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        # The loop ran at 10 Hz of the autopilot's clock, not of the wall clock.
+        t = np.array([float(r["t"]) for r in rows])
+        assert np.median(np.diff(t)) == pytest.approx(0.1, abs=0.02)
+        assert (logs / f"flight-{sysid}.tlog").stat().st_size > 10_000
+
+    # Formation precision from the stub's ground truth, never the daemons' estimates.
+    rows = np.array([(t, s, *m.origin.to_enu(lat, lon, alt)) for t, s, lat, lon, alt in team.truth.rows])
+    times = np.unique(rows[:, 0])
+    sel = times[(times >= t4 + 30.0) & (times <= t4 + 60.0)]
+    d0 = m.formation.d0
+    errs, seps = [], []
+    for tt in sel[::5]:
+        P = rows[rows[:, 0] == tt][:, 2:5]
+        if len(P) != N:
+            continue
+        D = np.linalg.norm(P[:, None, :2] - P[None, :, :2], axis=2)
+        errs.extend(abs(D[i, j] - d0) for i in range(N) for j in range(i + 1, N))  # N = 3: all neighbours
+        D3 = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2)
+        seps.append(D3[np.triu_indices(N, 1)].min())
+    assert len(errs) > 30
+    p95 = float(np.percentile(errs, 95))
+    assert p95 <= 2.0, f"phase-4 pair error p95 {p95:.2f} m"
+    assert min(seps) >= m.safety.min_separation
+    assert math.isfinite(p95)
