@@ -42,6 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from protocol.ardupilot import MavCmd, ModeFlag, ParamType, PlaneMode
 from sitl.autopilot import Autopilot
 
 HOME = (43.5637, 1.4800, 150.0)
@@ -51,14 +52,14 @@ TICK = 0.1  # s of simulated time between two actions of the sequence
 PARAMS = ("TKOFF_ALT", "FS_GCS_ENABL", "FS_LONG_TIMEOUT", "FS_LONG_ACTN", "FS_SHORT_ACTN",
           "ROLL_LIMIT_DEG", "AIRSPEED_MIN", "AIRSPEED_MAX", "AIRSPEED_CRUISE", "WP_LOITER_RAD",
           "TECS_CLMB_MAX", "TECS_SINK_MAX", "MAV_GCS_SYSID", "ARMING_CHECK")
-PT_NAMES = {1: "UINT8", 2: "INT8", 4: "INT16", 6: "INT32", 9: "REAL32"}
+PT_NAMES = {int(t): t.name for t in ParamType}
 # plane.parm's values of the parameters the stub has (the rest are ArduPlane defaults).
 PLANE_PARM = {"AIRSPEED_CRUISE": 22.0, "ROLL_LIMIT_DEG": 65.0, "AIRSPEED_MIN": 10.0,
               "AIRSPEED_MAX": 30.0, "WP_LOITER_RAD": 80.0}
 
-CMD_ARM, CMD_SET_MODE, CMD_REPOSITION = 400, 176, 192
-CMD_SPEED, CMD_ALT = 43000, 43001
-MODE_TAKEOFF, MODE_GUIDED = 13, 15
+CMD_ARM, CMD_SET_MODE, CMD_REPOSITION = MavCmd.COMPONENT_ARM_DISARM, MavCmd.DO_SET_MODE, MavCmd.DO_REPOSITION
+CMD_SPEED, CMD_ALT = MavCmd.GUIDED_CHANGE_SPEED, MavCmd.GUIDED_CHANGE_ALTITUDE
+MODE_TAKEOFF, MODE_GUIDED = PlaneMode.TAKEOFF, PlaneMode.GUIDED
 ROLL_ONLY = 0b11000110  # SET_ATTITUDE_TARGET type_mask: attitude used, roll only
 
 
@@ -189,7 +190,7 @@ class ArduLink:
             st["home"] = msg
         elif typ == "HEARTBEAT" and msg.get_srcSystem() == 1:
             st["mode"] = msg.custom_mode
-            st["armed"] = bool(msg.base_mode & 128)
+            st["armed"] = bool(msg.base_mode & ModeFlag.SAFETY_ARMED)
         elif typ == "STATUSTEXT":
             self.texts.append((self.now, msg.text))
         elif typ == "COMMAND_ACK":
@@ -386,7 +387,7 @@ def metrics(log: dict) -> dict[str, str]:
     out["boot to home set, s"] = f"{first(lambda s: s['home']):.1f}"
     out["lat before the origin, deg"] = f"{log['lat_before_origin']:.2e}"
     out["boot to arming accepted, s"] = f"{first(lambda s: s['armed']):.1f}"
-    names = {0: "MANUAL", 11: "RTL", 13: "TAKEOFF", 15: "GUIDED"}
+    names = {int(m): m.name for m in (PlaneMode.MANUAL, PlaneMode.RTL, PlaneMode.TAKEOFF, PlaneMode.GUIDED)}
     out["mode 3 s after FS_GCS_ENABL=1, no GCS"] = names.get(log["mode_without_gcs"], str(log["mode_without_gcs"]))
     out["mode after GCS heartbeats"] = names.get(log["mode_after_gcs"], str(log["mode_after_gcs"]))
     tk = log.get("tkoff_alt_60.7")

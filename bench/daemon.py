@@ -39,13 +39,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from protocol.ardupilot import MavCmd  # noqa: E402
 from protocol.keys import write_key_file  # noqa: E402
 from protocol.shared.zenoh_session import loopback_config_text  # noqa: E402
 from sitl.mavlink_server import MSG_GLOBAL_POSITION_INT, Swarm, VehicleServer, start_in_thread  # noqa: E402
 from sitl.ports import free_ports  # noqa: E402
 
 MISSION = ROOT / "examples" / "paper.toml"
-GUIDED_CHANGE = (43000, 43001, 43002)
+GUIDED_CHANGE = (MavCmd.GUIDED_CHANGE_SPEED, MavCmd.GUIDED_CHANGE_ALTITUDE, MavCmd.GUIDED_CHANGE_HEADING)
 TARGET_P99_MS = 20.0
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any, Final, NoReturn
 
 from protocol import keyspace
+from protocol.ardupilot import PlaneMode
 from protocol.commander import DEFAULT_OPERATOR_ID, Commander, CommandResult
 from protocol.errors import REASONS, ProtocolError
 from protocol.flags import Flag, condition_bits, waypoint_index
@@ -44,10 +45,8 @@ SETTLE_S: Final[float] = 0.5  # listen at least this long: links to the agents c
 EXIT_OK, EXIT_NONE_HEARD, EXIT_USAGE, EXIT_NOT_READY, EXIT_NOT_ACKED = 0, 1, 2, 3, 4
 
 #: ArduPlane custom_mode numbers (docs/design.md, "The aircraft interface: ArduPlane GUIDED").
-MODES: Final[dict[int, str]] = {
-    0: "MANUAL", 1: "CIRCLE", 5: "FBWA", 10: "AUTO", 11: "RTL", 12: "LOITER", 13: "TAKEOFF", 15: "GUIDED",
-}  # fmt: skip
-GUIDED: Final[int] = 15
+MODES: Final[dict[int, str]] = {int(m): m.name for m in PlaneMode if m != PlaneMode.INITIALISING}
+GUIDED: Final[int] = PlaneMode.GUIDED
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ ArduPlane answers it, returning a ``MAV_RESULT``), :meth:`Autopilot.set_mode`,
 
 Behaviour follows what docs/design.md records from ArduPlane 4.7-dev SITL:
 
-* modes by ``custom_mode`` number (:class:`Mode`); re-selecting the current mode is a no-op
+* modes by ``custom_mode`` number (:class:`protocol.ardupilot.PlaneMode`); re-selecting the current mode is a no-op
   (ArduPlane's ``set_mode`` returns early), any other mode change clears the GUIDED
   overrides;
 * ``MAV_CMD_GUIDED_CHANGE_SPEED/_ALTITUDE/_HEADING`` with ArduPlane's ACKs: FAILED outside
@@ -67,85 +67,38 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import ClassVar
 
 import numpy as np
 
+from protocol.ardupilot import FORCE_ARM_MAGIC, MavCmd, MavFrame, MavResult, ModeFlag, ParamType, PlaneMode
 from sitl.model import FixedWingModel, G, ModelParams
 
-
-class Mode(IntEnum):
-    """ArduPlane ``custom_mode`` numbers."""
-
-    MANUAL = 0
-    CIRCLE = 1
-    FBWA = 5
-    AUTO = 10
-    RTL = 11
-    LOITER = 12
-    TAKEOFF = 13
-    GUIDED = 15
-    INITIALISING = 16
-
-
-class MavResult(IntEnum):
-    """``MAV_RESULT`` values (defined here so the autopilot does not need the MAVLink layer)."""
-
-    ACCEPTED = 0
-    TEMPORARILY_REJECTED = 1
-    DENIED = 2
-    UNSUPPORTED = 3
-    FAILED = 4
-
-
-# MAV_CMD numbers used here.
-CMD_NAV_RETURN_TO_LAUNCH = 20
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_DO_CHANGE_SPEED = 178
-CMD_DO_SET_HOME = 179
-CMD_DO_REPOSITION = 192
-CMD_COMPONENT_ARM_DISARM = 400
-CMD_GUIDED_CHANGE_SPEED = 43000
-CMD_GUIDED_CHANGE_ALTITUDE = 43001
-CMD_GUIDED_CHANGE_HEADING = 43002
-
-FORCE_MAGIC = 21196.0  # ArduPilot's "force" value in param2 of ARM_DISARM
-MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-
-# MAV_FRAME values accepted for altitudes.
-FRAME_GLOBAL = 0
-FRAME_GLOBAL_RELATIVE_ALT = 3
-FRAME_GLOBAL_INT = 5
-FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-_AMSL_FRAMES = {FRAME_GLOBAL, FRAME_GLOBAL_INT}
-_REL_FRAMES = {FRAME_GLOBAL_RELATIVE_ALT, FRAME_GLOBAL_RELATIVE_ALT_INT}
-
-# MAV_PARAM_TYPE values.
-PT_INT8, PT_INT16, PT_INT32, PT_REAL32 = 2, 4, 6, 9
+# The MAV_FRAME values accepted for altitudes.
+_AMSL_FRAMES = {MavFrame.GLOBAL, MavFrame.GLOBAL_INT}
+_REL_FRAMES = {MavFrame.GLOBAL_RELATIVE_ALT, MavFrame.GLOBAL_RELATIVE_ALT_INT}
 
 # name -> (default, MAV_PARAM_TYPE, doc). A small but real table: the meanings are
 # ArduPlane's (4.7 names where they changed).
 PARAM_DEFAULTS: dict[str, tuple[float, int, str]] = {
-    "MAV_SYSID": (1, PT_INT16, "this vehicle's MAVLink system id (applied at reboot)"),
-    "MAV_GCS_SYSID": (255, PT_INT16, "sysid whose heartbeats feed the GCS failsafe"),
-    "TKOFF_ALT": (50, PT_INT16, "TAKEOFF mode target altitude above home, whole m"),
-    "WP_LOITER_RAD": (60, PT_INT16, "loiter radius, m; negative = counter-clockwise"),
-    "RTL_RADIUS": (0, PT_INT16, "RTL loiter radius, m; 0 = WP_LOITER_RAD"),
-    "RTL_ALTITUDE": (100.0, PT_REAL32, "RTL altitude above home, m; -1 = current"),
-    "AIRSPEED_MIN": (10, PT_INT16, "minimum commanded airspeed, m/s"),
-    "AIRSPEED_MAX": (30, PT_INT16, "maximum commanded airspeed, m/s"),
-    "AIRSPEED_CRUISE": (22.0, PT_REAL32, "cruise airspeed, m/s"),
-    "ROLL_LIMIT_DEG": (45.0, PT_REAL32, "maximum bank angle, deg"),
-    "TECS_CLMB_MAX": (5.0, PT_REAL32, "maximum climb rate, m/s"),
-    "TECS_SINK_MAX": (5.0, PT_REAL32, "maximum sink rate, m/s"),
-    "NAVL1_PERIOD": (15.0, PT_REAL32, "L1 period, s (plane.parm's 15; ArduPlane's default 17)"),
-    "FS_GCS_ENABL": (0, PT_INT8, "GCS failsafe: 0 off, 1 heartbeat, 2 RSSI, 3 heartbeat in AUTO"),
-    "FS_LONG_TIMEOUT": (5.0, PT_REAL32, "long (and GCS) failsafe timeout, s"),
-    "FS_LONG_ACTN": (0, PT_INT8, "long failsafe action: 0 continue, 1 RTL, 2 glide, 3 chute"),
-    "FS_SHORT_ACTN": (0, PT_INT8, "short (RC only) failsafe action"),
-    "ARMING_CHECK": (1, PT_INT32, "pre-arm checks; 0 skips the estimator wait"),
+    "MAV_SYSID": (1, ParamType.INT16, "this vehicle's MAVLink system id (applied at reboot)"),
+    "MAV_GCS_SYSID": (255, ParamType.INT16, "sysid whose heartbeats feed the GCS failsafe"),
+    "TKOFF_ALT": (50, ParamType.INT16, "TAKEOFF mode target altitude above home, whole m"),
+    "WP_LOITER_RAD": (60, ParamType.INT16, "loiter radius, m; negative = counter-clockwise"),
+    "RTL_RADIUS": (0, ParamType.INT16, "RTL loiter radius, m; 0 = WP_LOITER_RAD"),
+    "RTL_ALTITUDE": (100.0, ParamType.REAL32, "RTL altitude above home, m; -1 = current"),
+    "AIRSPEED_MIN": (10, ParamType.INT16, "minimum commanded airspeed, m/s"),
+    "AIRSPEED_MAX": (30, ParamType.INT16, "maximum commanded airspeed, m/s"),
+    "AIRSPEED_CRUISE": (22.0, ParamType.REAL32, "cruise airspeed, m/s"),
+    "ROLL_LIMIT_DEG": (45.0, ParamType.REAL32, "maximum bank angle, deg"),
+    "TECS_CLMB_MAX": (5.0, ParamType.REAL32, "maximum climb rate, m/s"),
+    "TECS_SINK_MAX": (5.0, ParamType.REAL32, "maximum sink rate, m/s"),
+    "NAVL1_PERIOD": (15.0, ParamType.REAL32, "L1 period, s (plane.parm's 15; ArduPlane's default 17)"),
+    "FS_GCS_ENABL": (0, ParamType.INT8, "GCS failsafe: 0 off, 1 heartbeat, 2 RSSI, 3 heartbeat in AUTO"),
+    "FS_LONG_TIMEOUT": (5.0, ParamType.REAL32, "long (and GCS) failsafe timeout, s"),
+    "FS_LONG_ACTN": (0, ParamType.INT8, "long failsafe action: 0 continue, 1 RTL, 2 glide, 3 chute"),
+    "FS_SHORT_ACTN": (0, ParamType.INT8, "short (RC only) failsafe action"),
+    "ARMING_CHECK": (1, ParamType.INT32, "pre-arm checks; 0 skips the estimator wait"),
 }
 # Pre-4.7 names still answered, so that tools written for older firmware find them.
 PARAM_ALIASES = {"SYSID_THISMAV": "MAV_SYSID", "SYSID_MYGCS": "MAV_GCS_SYSID"}
@@ -265,7 +218,7 @@ class Autopilot:
         st.north, st.east = offset_ne
         st.heading = math.radians(heading_deg) % _TWO_PI
         self._apply_params()
-        self.mode = Mode.MANUAL
+        self.mode = PlaneMode.MANUAL
         self.armed = False
         self.crashed = False  # set by fault injection: the vehicle no longer exists
         self.home_set = False
@@ -345,9 +298,9 @@ class Autopilot:
         if name not in self.params or not _finite(value):
             return False
         ptype = self._param_type[name]
-        if ptype == PT_INT32:
+        if ptype == ParamType.INT32:
             value = float(round(value))
-        elif ptype != PT_REAL32:
+        elif ptype != ParamType.REAL32:
             value = float(math.trunc(value))  # ArduPlane: TKOFF_ALT 60.7 reads back 60
         self.params[name] = float(value)
         if hasattr(self, "model"):
@@ -372,14 +325,14 @@ class Autopilot:
         """Change flight mode; returns a MAV_RESULT (FAILED for an unknown mode or one
         that needs a position before the estimator has settled)."""
         try:
-            m = Mode(int(mode))
+            m = PlaneMode(int(mode))
         except (ValueError, TypeError, OverflowError):
             return MavResult.FAILED
-        if m == Mode.INITIALISING:
+        if m == PlaneMode.INITIALISING:
             return MavResult.FAILED
         if m == self.mode:
             return MavResult.ACCEPTED  # ArduPlane returns early: overrides persist
-        needs_pos = m in (Mode.AUTO, Mode.RTL, Mode.LOITER, Mode.GUIDED, Mode.TAKEOFF)
+        needs_pos = m in (PlaneMode.AUTO, PlaneMode.RTL, PlaneMode.LOITER, PlaneMode.GUIDED, PlaneMode.TAKEOFF)
         if needs_pos and not self.position_valid(now):
             self.text(4, f"Mode change to {m.name} failed: requires position")
             return MavResult.FAILED
@@ -396,18 +349,18 @@ class Autopilot:
         r = self.params["WP_LOITER_RAD"]
         return max(abs(r), 5.0), r < 0
 
-    def _enter(self, m: Mode) -> None:
+    def _enter(self, m: PlaneMode) -> None:
         st = self.model.state
         self._clear_overrides()
         self.mode = m
         here = (st.north, st.east)
         r, ccw = self._loiter_radius()
-        if m in (Mode.LOITER, Mode.GUIDED):
+        if m in (PlaneMode.LOITER, PlaneMode.GUIDED):
             self._target_ne, self._target_alt = here, st.alt
             self._radius, self._ccw = r, ccw
-        elif m == Mode.CIRCLE:
+        elif m == PlaneMode.CIRCLE:
             self._target_alt = st.alt
-        elif m in (Mode.RTL, Mode.AUTO):
+        elif m in (PlaneMode.RTL, PlaneMode.AUTO):
             # AUTO with the (always empty) mission completes at once and loiters at home.
             rr = self.params["RTL_RADIUS"]
             self._radius = max(abs(rr), 5.0) if rr else r
@@ -415,7 +368,7 @@ class Autopilot:
             self._target_ne = self.model.local(self.home[0], self.home[1])
             ra = self.params["RTL_ALTITUDE"]
             self._target_alt = st.alt if ra < 0 else self.home[2] + ra
-        elif m == Mode.TAKEOFF:
+        elif m == PlaneMode.TAKEOFF:
             self._takeoff_heading = st.heading
             self._takeoff_done = False
             self._target_alt = self.home[2] + self.params["TKOFF_ALT"]
@@ -423,7 +376,7 @@ class Autopilot:
             self._target_ne = (st.north + d * math.cos(st.heading), st.east + d * math.sin(st.heading))
             self._radius, self._ccw = r, ccw
             self._takeoff_armed_at = self.now if self.armed else None
-        elif m in (Mode.MANUAL, Mode.FBWA):
+        elif m in (PlaneMode.MANUAL, PlaneMode.FBWA):
             self._target_alt = st.alt
         self.text(6, f"Flight mode {m.name}")
 
@@ -446,7 +399,7 @@ class Autopilot:
         return int(handler(self, p, is_int, frame, now))
 
     def _cmd_arm(self, p, is_int, frame, now) -> int:
-        force = p[1] == FORCE_MAGIC
+        force = p[1] == FORCE_ARM_MAGIC
         if p[0] == 1.0:
             if self.armed:
                 return MavResult.ACCEPTED
@@ -474,12 +427,12 @@ class Autopilot:
     def _cmd_set_mode(self, p, is_int, frame, now) -> int:
         if not _finite(p[0], p[1]):
             return MavResult.FAILED
-        if not int(p[0]) & MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not int(p[0]) & ModeFlag.CUSTOM_MODE_ENABLED:
             return MavResult.UNSUPPORTED
         return self.set_mode(int(p[1]), now)
 
     def _cmd_rtl(self, p, is_int, frame, now) -> int:
-        return self.set_mode(Mode.RTL, now)
+        return self.set_mode(PlaneMode.RTL, now)
 
     def _cmd_change_speed(self, p, is_int, frame, now) -> int:
         # p1 speed type (0 airspeed, 1 groundspeed), p2 speed (-1/-2: no change).
@@ -518,7 +471,7 @@ class Autopilot:
     def _cmd_reposition(self, p, is_int, frame, now) -> int:
         if not is_int:
             return MavResult.UNSUPPORTED
-        if self.mode != Mode.GUIDED and not (_finite(p[1]) and int(p[1]) & 1):
+        if self.mode != PlaneMode.GUIDED and not (_finite(p[1]) and int(p[1]) & 1):
             return MavResult.FAILED
         lat, lon = p[4], p[5]
         if not _finite(lat, lon) or not (-90 <= lat <= 90 and -180 <= lon <= 180):
@@ -530,8 +483,8 @@ class Autopilot:
             alt = self._alt_from_frame(p[6], frame)
             if alt is None:
                 return MavResult.DENIED
-        if self.mode != Mode.GUIDED:
-            res = self.set_mode(Mode.GUIDED, now)
+        if self.mode != PlaneMode.GUIDED:
+            res = self.set_mode(PlaneMode.GUIDED, now)
             if res != MavResult.ACCEPTED:
                 return res
         self._target_ne = self.model.local(lat, lon)
@@ -545,7 +498,7 @@ class Autopilot:
         return MavResult.ACCEPTED
 
     def _cmd_guided_speed(self, p, is_int, frame, now) -> int:
-        if self.mode != Mode.GUIDED:
+        if self.mode != PlaneMode.GUIDED:
             return MavResult.FAILED
         if not _finite(p[0]) or int(p[0]) != 0:
             return MavResult.DENIED  # only airspeed (type 0) is supported by ArduPlane
@@ -560,7 +513,7 @@ class Autopilot:
         return MavResult.ACCEPTED
 
     def _cmd_guided_alt(self, p, is_int, frame, now) -> int:
-        if self.mode != Mode.GUIDED:
+        if self.mode != PlaneMode.GUIDED:
             return MavResult.FAILED
         if not _finite(p[6]) or p[6] == 0.0:
             return MavResult.DENIED
@@ -576,7 +529,7 @@ class Autopilot:
         return MavResult.ACCEPTED
 
     def _cmd_guided_heading(self, p, is_int, frame, now) -> int:
-        if self.mode != Mode.GUIDED:
+        if self.mode != PlaneMode.GUIDED:
             return MavResult.FAILED
         if not _finite(p[0]):
             return MavResult.DENIED
@@ -598,15 +551,15 @@ class Autopilot:
         return MavResult.ACCEPTED
 
     _COMMANDS: ClassVar[dict[int, Callable[..., int]]] = {
-        CMD_COMPONENT_ARM_DISARM: _cmd_arm,
-        CMD_DO_SET_MODE: _cmd_set_mode,
-        CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
-        CMD_DO_CHANGE_SPEED: _cmd_change_speed,
-        CMD_DO_SET_HOME: _cmd_set_home,
-        CMD_DO_REPOSITION: _cmd_reposition,
-        CMD_GUIDED_CHANGE_SPEED: _cmd_guided_speed,
-        CMD_GUIDED_CHANGE_ALTITUDE: _cmd_guided_alt,
-        CMD_GUIDED_CHANGE_HEADING: _cmd_guided_heading,
+        MavCmd.COMPONENT_ARM_DISARM: _cmd_arm,
+        MavCmd.DO_SET_MODE: _cmd_set_mode,
+        MavCmd.NAV_RETURN_TO_LAUNCH: _cmd_rtl,
+        MavCmd.DO_CHANGE_SPEED: _cmd_change_speed,
+        MavCmd.DO_SET_HOME: _cmd_set_home,
+        MavCmd.DO_REPOSITION: _cmd_reposition,
+        MavCmd.GUIDED_CHANGE_SPEED: _cmd_guided_speed,
+        MavCmd.GUIDED_CHANGE_ALTITUDE: _cmd_guided_alt,
+        MavCmd.GUIDED_CHANGE_HEADING: _cmd_guided_heading,
     }
 
     FORCED_TIMEOUT_S = 3.0  # ArduPlane's ModeGuided::update: a forced roll lasts 3 s
@@ -615,7 +568,7 @@ class Autopilot:
         """SET_ATTITUDE_TARGET as ArduPlane reads it: only in GUIDED; the mask is read inverted,
         and the roll is forced when the attitude or the roll-rate bit is used. Pitch and
         throttle forcing are not modelled (TECS keeps them)."""
-        if self.mode != Mode.GUIDED or len(q) != 4 or not _finite(*q):
+        if self.mode != PlaneMode.GUIDED or len(q) != 4 or not _finite(*q):
             return False
         used = (type_mask ^ 0xFF) & 0b10000111
         if not (used & 0b10000001):
@@ -626,13 +579,13 @@ class Autopilot:
 
     def force_roll(self, roll: float) -> None:
         """A forced roll (rad), flown in GUIDED for FORCED_TIMEOUT_S from now."""
-        if self.mode == Mode.GUIDED and math.isfinite(roll):
+        if self.mode == PlaneMode.GUIDED and math.isfinite(roll):
             self._forced_roll = roll
             self._forced_roll_t = self.now
 
     def set_position_target_alt(self, alt: float, frame: int) -> bool:
         """SET_POSITION_TARGET_GLOBAL_INT in plane GUIDED: only the altitude is used."""
-        if self.mode != Mode.GUIDED or not _finite(alt):
+        if self.mode != PlaneMode.GUIDED or not _finite(alt):
             return False
         a = self._alt_from_frame(alt, frame)
         if a is None:
@@ -671,24 +624,24 @@ class Autopilot:
         enabl = int(self.params["FS_GCS_ENABL"])
         if self.failsafe or self._gcs_last_seen is None or enabl not in (1, 3):
             return
-        if enabl == 3 and self.mode != Mode.AUTO:
+        if enabl == 3 and self.mode != PlaneMode.AUTO:
             return
         if self.now - self._gcs_last_seen <= self.params["FS_LONG_TIMEOUT"]:
             return
         self.failsafe = True
         self.text(4, "GCS Failsafe On")
         action = int(self.params["FS_LONG_ACTN"])
-        if self.mode in (Mode.GUIDED, Mode.AUTO):
+        if self.mode in (PlaneMode.GUIDED, PlaneMode.AUTO):
             if action == 1:
-                self._enter(Mode.RTL)
+                self._enter(PlaneMode.RTL)
             elif action == 2:
-                self._enter(Mode.FBWA)
-        elif self.mode in (Mode.MANUAL, Mode.FBWA, Mode.CIRCLE, Mode.LOITER):
+                self._enter(PlaneMode.FBWA)
+        elif self.mode in (PlaneMode.MANUAL, PlaneMode.FBWA, PlaneMode.CIRCLE, PlaneMode.LOITER):
             if action == 2:
-                if self.mode != Mode.FBWA:
-                    self._enter(Mode.FBWA)
+                if self.mode != PlaneMode.FBWA:
+                    self._enter(PlaneMode.FBWA)
             elif action != 3:
-                self._enter(Mode.RTL)
+                self._enter(PlaneMode.RTL)
 
     # ------------------------------------------------------------------ guidance
     def _current_speed_target(self) -> float:
@@ -766,7 +719,7 @@ class Autopilot:
             # Only TAKEOFF mode starts a take-off roll, a second after arming; elsewhere the
             # engine idles.
             t_arm = self._takeoff_armed_at
-            cmd.throttle = (self.mode == Mode.TAKEOFF and t_arm is not None
+            cmd.throttle = (self.mode == PlaneMode.TAKEOFF and t_arm is not None
                             and self.now - t_arm >= self.TAKEOFF_DELAY_S)
             cmd.bank = 0.0
             cmd.climb_rate = self.model.params.takeoff_climb if cmd.throttle else 0.0
@@ -776,7 +729,7 @@ class Autopilot:
             return
         cmd.throttle = True
         m = self.mode
-        if m == Mode.TAKEOFF:
+        if m == PlaneMode.TAKEOFF:
             if not self._takeoff_done and st.alt >= alt_target:
                 self._takeoff_done = True
                 self._alt_dem = alt_target  # level off: TECS on TKOFF_ALT at once
@@ -792,9 +745,9 @@ class Autopilot:
                     cmd.bank = self._loiter_bank(bank_max)
                 return
             cmd.bank = self._loiter_bank(bank_max)
-        elif m in (Mode.LOITER, Mode.RTL, Mode.AUTO):
+        elif m in (PlaneMode.LOITER, PlaneMode.RTL, PlaneMode.AUTO):
             cmd.bank = self._loiter_bank(bank_max)
-        elif m == Mode.GUIDED:
+        elif m == PlaneMode.GUIDED:
             bmax = min(bank_max, self._ov_bank_max) if self._ov_bank_max else bank_max
             if self.now - self._forced_roll_t < self.FORCED_TIMEOUT_S:
                 cmd.bank = max(-bank_max, min(bank_max, self._forced_roll))
@@ -810,7 +763,7 @@ class Autopilot:
                     alt_target = self._ov_alt_demand
                 else:
                     alt_target = self._ov_alt
-        elif m == Mode.CIRCLE:
+        elif m == PlaneMode.CIRCLE:
             cmd.bank = math.radians(15.0)
         else:  # MANUAL / FBWA without sticks: wings level
             cmd.bank = 0.0

@@ -34,7 +34,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from sitl.autopilot import PARAM_ALIASES, Autopilot, MavResult, Telemetry
+from protocol.ardupilot import MavResult
+from sitl.autopilot import PARAM_ALIASES, Autopilot, Telemetry
 from sitl.faults import FaultPlan
 from sitl.model import wind_components
 from sitl.truth import TruthRecorder

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from onboard.agent.core import AgentCore, AttitudeTarget, OwnState, Tick
+from onboard.agent.core import AgentCore, Tick
+from onboard.agent.interface import AttitudeTarget, OwnState
 from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from onboard.mission import Mission, Team
 from sitl.autopilot import Autopilot

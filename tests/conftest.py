@@ -15,6 +15,7 @@ os.environ.setdefault("MAVLINK20", "1")  # pymavlink sends MAVLink 2 (must prece
 
 from pymavlink import mavutil
 
+from protocol.ardupilot import MavCmd
 from sitl.mavlink_server import Swarm, SwarmThread
 
 SPEEDUP = 10.0  # simulated seconds per wall second in the integration tests
@@ -198,6 +199,6 @@ def fly_to_altitude(gcs: Gcs, tkoff_alt: float = 30.0) -> None:
     gcs.rate(mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10)
     gcs.rate(mavutil.mavlink.MAVLINK_MSG_ID_VFR_HUD, 10)
     assert gcs.set_mode(13) == 0
-    wait_until(lambda: gcs.command(400, 1) == 0, 10, "arming")
+    wait_until(lambda: gcs.command(MavCmd.COMPONENT_ARM_DISARM, 1) == 0, 10, "arming")
     gcs.wait_msg("GLOBAL_POSITION_INT", lambda m: m.relative_alt > (tkoff_alt - 2) * 1000,
                  timeout=60 / SPEEDUP * 10)

@@ -37,28 +37,17 @@ from onboard.adapters.mavlink_link import STREAMS, LinkConfig, MavlinkLink
 from onboard.adapters.peers import PeerLink, PeerLinkConfig, team_of
 from onboard.adapters.telemetry import TelemetryFusion
 from onboard.adapters.ticklog import TICK_COLUMNS, tick_row
-from onboard.agent.core import (
-    CMD_DO_SET_MODE,
-    MODE_GUIDED,
-    MODE_LOITER,
-    MODE_RTL,
-    Action,
-    AgentCore,
-    AttitudeTarget,
-    OwnState,
-    Tick,
-    set_mode,
-)
+from onboard.agent.core import AgentCore, Tick
+from onboard.agent.interface import Action, AttitudeTarget, OwnState, set_mode
 from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
 from onboard.mission import Mission
+from protocol.ardupilot import MavCmd, MavResult, PlaneMode
 from protocol.messages import CommandCode, EventCode, Health
 from protocol.shared.zenoh_session import ZenohSettings
 
 log = logging.getLogger("vlswarm.onboard")
 
 TICK_MIN = 0.09  # s of autopilot time: a faster position stream is not a faster loop
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_IN_PROGRESS = 5
 
 
 class DaemonError(Exception):
@@ -312,9 +301,9 @@ class Daemon:
     def _handle(self, msg: Any, wall: float) -> bool:
         mtype = msg.get_type()
         if mtype == "COMMAND_ACK" and msg.get_srcSystem() == self.sysid:
-            if msg.result in (MAV_RESULT_ACCEPTED, MAV_RESULT_IN_PROGRESS):
+            if msg.result in (MavResult.ACCEPTED, MavResult.IN_PROGRESS):
                 self.stats.acks += 1
-                if msg.command == CMD_DO_SET_MODE and self._mode_requested is not None:
+                if msg.command == MavCmd.DO_SET_MODE and self._mode_requested is not None:
                     # Heartbeats come at 1 Hz: take the accepted mode now, so that no GUIDED
                     # setpoint follows our own switch to RTL or LOITER.
                     self.fusion.mode = self._mode_requested
@@ -345,12 +334,12 @@ class Daemon:
         actions = list(tick.actions)
         if self._rtl_requested:
             self._rtl_requested = False
-            actions.append(set_mode(MODE_RTL))
-        if (not own.position_valid and own.mode == MODE_GUIDED and tick.decision.phase >= Phase.WAIT
+            actions.append(set_mode(PlaneMode.RTL))
+        if (not own.position_valid and own.mode == PlaneMode.GUIDED and tick.decision.phase >= Phase.WAIT
                 and wall - self._last_loiter_wall >= 2.0):
             # GUIDED overrides fly on blind without a position; LOITER holds on the autopilot's own.
             self._last_loiter_wall = wall
-            actions.append(set_mode(MODE_LOITER))
+            actions.append(set_mode(PlaneMode.LOITER))
             self._event(EventCode.WARNING, "position invalid: LOITER")
         for a in actions:
             self._send(a)
@@ -440,7 +429,7 @@ class Daemon:
         if isinstance(cmd, AttitudeTarget):
             self.link.send_roll(self.sysid, cmd.roll)  # not a COMMAND: no ACK, refreshed every tick
             return
-        if cmd.command == CMD_DO_SET_MODE:
+        if cmd.command == MavCmd.DO_SET_MODE:
             self._mode_requested = int(cmd.params[1])
         if self.link.send_command(self.sysid, cmd):
             self.stats.commands += 1
@@ -490,18 +479,18 @@ class Daemon:
     def _shutdown(self) -> None:
         """SIGINT/SIGTERM: leave the aircraft in LOITER, not on a heading hold that flies on forever."""
         tick = self.last_tick
-        if tick is None or self.fusion.mode != MODE_GUIDED:
+        if tick is None or self.fusion.mode != PlaneMode.GUIDED:
             return
         self._event(EventCode.WARNING, "daemon stopping: LOITER")
         deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline and self.fusion.mode != MODE_LOITER:
-            self._send(set_mode(MODE_LOITER))
+        while time.monotonic() < deadline and self.fusion.mode != PlaneMode.LOITER:
+            self._send(set_mode(PlaneMode.LOITER))
             until = time.monotonic() + 0.5
-            while time.monotonic() < until and self.fusion.mode != MODE_LOITER:
+            while time.monotonic() < until and self.fusion.mode != PlaneMode.LOITER:
                 msg = self.link.recv(0.05)
                 if msg is not None:
                     self._handle(msg, time.monotonic())
-        if self.fusion.mode != MODE_LOITER:
+        if self.fusion.mode != PlaneMode.LOITER:
             log.error("sysid %s: the autopilot did not confirm LOITER", self.sysid)
 
     def summary(self) -> dict[str, Any]:

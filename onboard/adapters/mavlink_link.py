@@ -20,7 +20,8 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")  # speak MAVLink 2 (must precede the mavutil import)
 from pymavlink import mavutil
 
-from onboard.agent.core import MavCommand
+from onboard.agent.interface import MavCommand
+from protocol.ardupilot import ParamType
 
 log = logging.getLogger("vlswarm.mavlink")
 
@@ -214,7 +215,7 @@ class MavlinkLink:
             return self._refuse(f"PARAM_SET {name} {value}")
         return self._guard(
             self.conn.mav.param_set_send, target, COMP_AUTOPILOT, name.encode(), float(value),
-            mavutil.mavlink.MAV_PARAM_TYPE_REAL32,
+            ParamType.REAL32,
         )
 
     def request_streams(self, target: int, streams: dict[str, float] = STREAMS) -> None:

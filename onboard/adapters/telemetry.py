@@ -34,18 +34,19 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from onboard.agent.core import OwnState
+from onboard.agent.interface import OwnState
 from onboard.law.wind import wind_from_meteo
 from onboard.mission import Envelope, Origin
+from protocol.ardupilot import (
+    GPS_FIX_TYPE_3D,
+    MAV_AUTOPILOT_INVALID,
+    MAV_TYPE_GCS,
+    MAV_TYPE_ONBOARD_CONTROLLER,
+    LandedState,
+    ModeFlag,
+)
 
-GPS_FIX_3D = 3
 NO_ORIGIN_DEG = 0.01  # |lat| and |lon| below this: the estimator's offsets from (0, 0), not a place
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_LANDED_STATE_ON_GROUND = 1
-MAV_LANDED_STATE_IN_AIR = 2
-MAV_TYPE_GCS = 6
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
 
 SPEED_FACTOR = 3.0  # a speed beyond this many times the envelope's is a bad sample, not flight
 MIN_VERTICAL_LIMIT = 15.0  # m/s: a dive or a gust may exceed max_sink; beyond this, impossible
@@ -159,7 +160,7 @@ class TelemetryFusion:
         self.last_rx_wall = wall
         if mtype == "HEARTBEAT":
             self.mode = int(msg.custom_mode)
-            self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+            self.armed = bool(msg.base_mode & ModeFlag.SAFETY_ARMED)
             self.heartbeat_wall = wall
         elif mtype == "GLOBAL_POSITION_INT":
             return self._position(msg, wall)
@@ -354,11 +355,11 @@ class TelemetryFusion:
         p = self.position
         if p is None or not p.valid or (abs(p.lat) < NO_ORIGIN_DEG and abs(p.lon) < NO_ORIGIN_DEG):
             return False
-        return self.fix_type is None or self.fix_type >= GPS_FIX_3D
+        return self.fix_type is None or self.fix_type >= GPS_FIX_TYPE_3D
 
     def flying(self) -> bool:
         if self.landed_state is not None:
-            return self.landed_state == MAV_LANDED_STATE_IN_AIR
+            return self.landed_state == LandedState.IN_AIR
         return (self.alt_rel or 0.0) > 5.0
 
     def own_state(self) -> OwnState:

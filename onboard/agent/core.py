@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from onboard.agent.interface import Action, AttitudeTarget, OwnState, guided_command
 from onboard.agent.phases import (
     Decision,
     Flag,
@@ -23,76 +24,13 @@ from onboard.agent.phases import (
     extrapolated,
     live_peers,
 )
+from onboard.agent.takeoff import TakeoffSequencer
 from onboard.law import coordination as co
 from onboard.law.anticollision import avoidance_acceleration
 from onboard.law.commands import CommandBudget, GuidedCommand, TurnEfficiency, acceleration_to_command
 from onboard.law.wind import WindEstimator, ground_speed
 from onboard.mission import Mission
-
-# MAVLink numbers the core speaks (ArduPlane's; see docs/design.md).
-CMD_DO_SET_MODE = 176
-CMD_DO_REPOSITION = 192
-CMD_COMPONENT_ARM_DISARM = 400
-CMD_GUIDED_CHANGE_SPEED = 43000
-CMD_GUIDED_CHANGE_ALTITUDE = 43001
-CMD_GUIDED_CHANGE_HEADING = 43002
-FRAME_GLOBAL_INT = 5  # altitudes AMSL
-MODE_GUIDED = 15
-MODE_LOITER = 12
-MODE_RTL = 11
-MODE_TAKEOFF = 13
-
-
-@dataclass(frozen=True, slots=True)
-class MavCommand:
-    """A MAVLink command to put on the autopilot link (COMMAND_INT when ``is_int``)."""
-
-    command: int
-    params: tuple[float, float, float, float, float, float, float]
-    is_int: bool = False
-    frame: int = FRAME_GLOBAL_INT
-
-
-@dataclass(frozen=True, slots=True)
-class AttitudeTarget:
-    """SET_ATTITUDE_TARGET forcing the roll only (rad, positive right wing down).
-
-    ArduPlane GUIDED flies a forced roll for 3 s after the last one, with TECS still on pitch
-    and throttle (the GUIDED_CHANGE_SPEED/ALTITUDE setpoints), so it is sent every tick.
-    """
-
-    roll: float
-
-
-Action = MavCommand | AttitudeTarget
-
-
-def set_mode(mode: int) -> MavCommand:
-    return MavCommand(CMD_DO_SET_MODE, (1.0, float(mode), 0.0, 0.0, 0.0, 0.0, 0.0))
-
-
-@dataclass(frozen=True, slots=True)
-class OwnState:
-    """The agent's own state from its autopilot's telemetry (ENU about the mission origin)."""
-
-    t: float  # the autopilot's UNIX time, s
-    pos: tuple[float, float, float]
-    vel: tuple[float, float, float]
-    airspeed: float
-    mode: int
-    armed: bool
-    position_valid: bool = True
-    flying: bool = True
-    # Optional, for the wind (onboard/law/wind.py); without either the core flies as in calm air.
-    # heading: true heading of the airframe, rad clockwise from north (MAVLink ATTITUDE.yaw):
-    #   with the airspeed it gives the air velocity, and ground minus air velocity the wind.
-    # wind: the autopilot's own wind estimate, (east, north) m/s of where the air mass goes
-    #   (ArduPilot's WIND message gives speed and the direction it blows FROM, deg:
-    #   east = -speed·sin(dir), north = -speed·cos(dir); onboard.law.wind.wind_from_meteo);
-    #   used instead of the heading when given.
-    heading: float | None = None
-    wind: tuple[float, float] | None = None
-    roll: float | None = None  # rad, positive right wing down (ATTITUDE.roll): the turn efficiency
+from protocol.ardupilot import PlaneMode
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,79 +42,6 @@ class Tick:
     actions: tuple[Action, ...]
     commanding: bool  # False while the core holds off (Phase 0, not in GUIDED)
     turn_eff: float = 1.0  # the TurnEfficiency estimate the roll was asked with
-
-
-@dataclass
-class TakeoffSequencer:
-    """Phase 0 by the autopilot's own procedure: TAKEOFF mode, arm, climb, GUIDED to WP0."""
-
-    mission: Mission
-    sysid: int
-    retry_s: float = 1.5
-    # Within this of its layer the climb is over. Nearer than the layers' spacing: an aircraft
-    # heading for WP0 below its layer would cross the layer of one already circling there.
-    climb_margin: float = 3.0
-    min_climb: float = 20.0  # m: below this the climb is not over, whatever the autopilot's TKOFF_ALT
-    level_s: float = 3.0  # s of level flight above min_climb: the autopilot's TKOFF_ALT is reached
-    wp0_radius: float = 20.0
-    state: str = "wait_position"
-    _last_try: float = -math.inf
-    _repositioned: bool = False  # DO_REPOSITION to WP0 sent at least once
-    _slowed: bool = False  # the airspeed is down to V0 after the full-throttle climb
-    _level_since: float | None = None
-
-    def step(self, now: float, own: OwnState) -> tuple[list[MavCommand], bool]:
-        """Commands to send now, and whether Phase 0 is over (the aircraft is at WP0)."""
-        m = self.mission
-        layer = m.altitude_of(self.sysid)
-        if self.state == "wait_position":
-            if not own.position_valid:
-                return [], False
-            # Already airborne (a daemon restarted in flight): straight to WP0.
-            self.state = "goto_wp0" if own.armed and own.flying and own.pos[2] > 10.0 else "takeoff"
-        retry = now - self._last_try >= self.retry_s
-        out: list[MavCommand] = []
-        if self.state == "takeoff":
-            if own.armed and own.mode == MODE_TAKEOFF:
-                self.state = "climb"
-            elif retry:
-                self._last_try = now
-                if own.mode != MODE_TAKEOFF:
-                    out.append(set_mode(MODE_TAKEOFF))
-                else:
-                    out.append(MavCommand(CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)))
-        if self.state == "climb":
-            # TAKEOFF climbs to the autopilot's TKOFF_ALT, which may sit below our layer: once
-            # it levels off there, go on (DO_REPOSITION then takes the aircraft to its layer).
-            level = own.pos[2] >= self.min_climb and abs(own.vel[2]) < 0.5
-            self._level_since = (self._level_since if self._level_since is not None else now) if level else None
-            levelled = self._level_since is not None and now - self._level_since >= self.level_s
-            if own.pos[2] >= layer - self.climb_margin or levelled:
-                self.state = "goto_wp0"
-                retry = True
-        if self.state == "goto_wp0":
-            wp0 = m.waiting.wp0
-            if own.mode == MODE_GUIDED and self._repositioned and not self._slowed and retry:
-                # TAKEOFF climbs at full throttle and the reposition loiters at the cruise speed:
-                # ArduPlane reached WP0 at 26-27 m/s, and its circle overshot by 170 m. Arrive at V0.
-                self._last_try = now
-                self._slowed = own.airspeed <= m.V0 + 2.0
-                out.append(MavCommand(CMD_GUIDED_CHANGE_SPEED, (0.0, m.V0, 0.0, 0, 0, 0, 0)))
-            if own.mode == MODE_GUIDED and self._repositioned:
-                # The autopilot circles WP0 at R0 once there: arriving on that circle is arriving.
-                reach = m.waiting.R0 + self.wp0_radius
-                if math.hypot(own.pos[0] - wp0.east, own.pos[1] - wp0.north) <= reach:
-                    self.state = "done"
-            elif retry:
-                self._last_try = now
-                self._repositioned = True
-                lat, lon, _ = m.origin.to_geodetic(wp0.east, wp0.north, 0.0)
-                ccw = 1.0 if m.waiting.direction > 0 else 0.0
-                out.append(MavCommand(
-                    CMD_DO_REPOSITION, (-1.0, 1.0, m.waiting.R0, ccw, lat, lon, m.origin.alt + layer),
-                    is_int=True, frame=FRAME_GLOBAL_INT,
-                ))
-        return out, self.state == "done"
 
 
 @dataclass
@@ -227,7 +92,7 @@ class AgentCore:
         kin = Kinematics(own.pos, own.vel)
         d = self.manager.step(now, kin, peers, command, takeoff_done)
         zero = np.zeros(2)
-        if d.phase == Phase.TAKEOFF or own.mode != MODE_GUIDED or not own.position_valid:
+        if d.phase == Phase.TAKEOFF or own.mode != PlaneMode.GUIDED or not own.position_valid:
             # Not ours to fly: Phase 0 is the autopilot's, and a pilot's or a failsafe's mode
             # change is respected rather than fought.
             flags = int(d.flags | (Flag.HOLD if d.phase != Phase.TAKEOFF else 0))
@@ -316,16 +181,3 @@ def _turn_back(acc: np.ndarray, rel: np.ndarray, vrel: np.ndarray, omega0: float
     sgn = 1.0 if omega0 > 0 else -1.0
     tangent = sgn * np.array([-rel[1], rel[0]]) / r
     return (V0 * tangent - vrel) / tau
-
-
-def guided_command(kind: str, cmd: GuidedCommand) -> MavCommand:
-    """ArduPlane's GUIDED_CHANGE_* for one kind of setpoint (altitude AMSL, rate 0)."""
-    if kind == "airspeed":
-        return MavCommand(CMD_GUIDED_CHANGE_SPEED, (0.0, cmd.airspeed, 0.0, 0, 0, 0, 0))
-    if kind == "course":
-        kind_p1 = 1.0 if cmd.heading else 0.0  # 1 = the airframe's heading, 0 = course over ground
-        return MavCommand(CMD_GUIDED_CHANGE_HEADING,
-                          (kind_p1, cmd.course_deg % 360.0, cmd.lateral_accel, 0, 0, 0, 0))
-    # docs/design.md: a nonzero rate only creeps on ArduPlane; 0 climbs at the TECS limit.
-    return MavCommand(CMD_GUIDED_CHANGE_ALTITUDE, (0.0, 0.0, 0.0, 0, 0, 0, cmd.altitude),
-                      is_int=True, frame=FRAME_GLOBAL_INT)

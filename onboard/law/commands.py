@@ -20,10 +20,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from enum import StrEnum
 
 from numpy.typing import ArrayLike
 
 from onboard.mission import AutopilotLink, Envelope, G
+
+
+class Setpoint(StrEnum):
+    """The three setpoints of a GUIDED command, each sent as its own MAVLink command."""
+
+    AIRSPEED = "airspeed"
+    COURSE = "course"
+    ALTITUDE = "altitude"
 
 
 @dataclass(frozen=True, slots=True)
@@ -185,8 +194,8 @@ class CommandBudget:
         self._tokens = self._capacity
         self._t_last: float | None = None
 
-    def due(self, cmd: GuidedCommand, now: float, course: bool = True) -> list[str]:
-        """The kinds ('airspeed', 'course', 'altitude') to send now; marks them as sent.
+    def due(self, cmd: GuidedCommand, now: float, course: bool = True) -> list[Setpoint]:
+        """The setpoints to send now; marks them as sent.
 
         ``course`` False leaves the course out (the turn is forced by roll instead)."""
         link = self.link
@@ -195,7 +204,7 @@ class CommandBudget:
             self._tokens = min(self._capacity, self._tokens + dt * link.max_commands_per_s)
         self._t_last = now
         s = self.sent
-        wants: list[tuple[float, str]] = []
+        wants: list[tuple[float, Setpoint]] = []
 
         def need(old: float | None, new: float, band: float, t_old: float, wrap: bool) -> float:
             if old is None:
@@ -208,17 +217,17 @@ class CommandBudget:
         # A switch between course and heading is a new setpoint whatever the angles.
         course_old = s.course_deg if cmd.heading == s.heading else None
         for kind, old, new, band, t_old, wrap in (
-            ("course", course_old, cmd.course_deg, link.deadband_course_deg, s.t_course, True),
-            ("airspeed", s.airspeed, cmd.airspeed, link.deadband_speed, s.t_airspeed, False),
-            ("altitude", s.altitude, cmd.altitude, link.deadband_alt, s.t_altitude, False),
+            (Setpoint.COURSE, course_old, cmd.course_deg, link.deadband_course_deg, s.t_course, True),
+            (Setpoint.AIRSPEED, s.airspeed, cmd.airspeed, link.deadband_speed, s.t_airspeed, False),
+            (Setpoint.ALTITUDE, s.altitude, cmd.altitude, link.deadband_alt, s.t_altitude, False),
         ):
-            if kind == "course" and not course:
+            if kind == Setpoint.COURSE and not course:
                 continue
             score = need(old, new, band, t_old, wrap)
             if score > 0:
                 wants.append((score, kind))
         wants.sort(reverse=True)
-        out: list[str] = []
+        out: list[Setpoint] = []
         for _, kind in wants:
             if self._tokens < 1.0:
                 break
@@ -226,11 +235,11 @@ class CommandBudget:
             out.append(kind)
         if out:
             upd = {}
-            if "course" in out:
+            if Setpoint.COURSE in out:
                 upd.update(course_deg=cmd.course_deg, t_course=now, heading=cmd.heading)
-            if "airspeed" in out:
+            if Setpoint.AIRSPEED in out:
                 upd.update(airspeed=cmd.airspeed, t_airspeed=now)
-            if "altitude" in out:
+            if Setpoint.ALTITUDE in out:
                 upd.update(altitude=cmd.altitude, t_altitude=now)
             self.sent = replace(s, **upd)
         return out

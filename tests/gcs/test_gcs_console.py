@@ -26,6 +26,7 @@ from gcs.cli import render, run
 from gcs.view import SwarmView
 from onboard.adapters.peers import PeerLink, PeerLinkConfig
 from protocol import AgentState, CommandCode, Health
+from protocol.ardupilot import PlaneMode
 from protocol.flags import Flag
 from protocol.keys import write_key_file
 from protocol.keyspace import state_key
@@ -38,7 +39,7 @@ KEY = bytes(range(50, 82))
 SWARM = "gcstest"
 SPEEDUP = 10.0
 READY = Flag.ON_CIRCLE | Flag.PATTERN | Flag.READY
-GUIDED, LOITER = 15, 12
+GUIDED, LOITER = PlaneMode.GUIDED, PlaneMode.LOITER
 
 
 class AgentClock:

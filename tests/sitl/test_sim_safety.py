@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard.agent.core import guided_command
+from onboard.agent.interface import guided_command
 from onboard.law.anticollision import avoidance_acceleration
 from onboard.law.commands import acceleration_to_command
 from onboard.mission import load, loads
-from sitl.autopilot import Autopilot, Mode
+from protocol.ardupilot import PlaneMode
+from sitl.autopilot import Autopilot
 from sitl.sim import SimConfig, simulate
 
 PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
@@ -141,7 +142,7 @@ def _fly(m, starts, targets, headings, T: float = 40.0) -> float:
         ap.model.cmd.throttle, ap.model.cmd.airspeed = True, m.V0
         ap.armed = True
         ap.advance_to(0.0)
-        assert ap.set_mode(int(Mode.GUIDED), 0.0) == 0
+        assert ap.set_mode(int(PlaneMode.GUIDED), 0.0) == 0
         aps.append(ap)
     best = math.inf
     for k in range(1, int(T / 0.1) + 1):

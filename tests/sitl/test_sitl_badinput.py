@@ -11,6 +11,8 @@ from conftest import wait_until
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from protocol.ardupilot import MavCmd
+
 M = mavutil.mavlink
 pytestmark = pytest.mark.integration
 
@@ -58,17 +60,17 @@ def test_nan_and_out_of_range_params_refused(swarm_factory, gcs_factory) -> None
     g.wait_msg("GLOBAL_POSITION_INT", lambda m: abs(m.lat) > 1e7, timeout=10)
     assert g.set_mode(15) == 0
     nan = math.nan
-    assert g.command(43000, 0, nan) == M.MAV_RESULT_FAILED
-    assert g.command(43000, nan, 20) == M.MAV_RESULT_DENIED
-    assert g.command(43002, 0, nan, 5) == M.MAV_RESULT_DENIED
-    assert g.command(43002, 0, 1e9, 5) == M.MAV_RESULT_DENIED
-    assert g.command(43001, 0, 0, 0, 0, 0, 0, nan) == M.MAV_RESULT_DENIED
+    assert g.command(MavCmd.GUIDED_CHANGE_SPEED, 0, nan) == M.MAV_RESULT_FAILED
+    assert g.command(MavCmd.GUIDED_CHANGE_SPEED, nan, 20) == M.MAV_RESULT_DENIED
+    assert g.command(MavCmd.GUIDED_CHANGE_HEADING, 0, nan, 5) == M.MAV_RESULT_DENIED
+    assert g.command(MavCmd.GUIDED_CHANGE_HEADING, 0, 1e9, 5) == M.MAV_RESULT_DENIED
+    assert g.command(MavCmd.GUIDED_CHANGE_ALTITUDE, 0, 0, 0, 0, 0, 0, nan) == M.MAV_RESULT_DENIED
     assert g.command(M.MAV_CMD_DO_SET_MODE, nan, nan) == M.MAV_RESULT_FAILED
     assert g.command(M.MAV_CMD_COMPONENT_ARM_DISARM, nan) == M.MAV_RESULT_UNSUPPORTED
     assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, nan, 1e5) == M.MAV_RESULT_DENIED
     assert g.command(M.MAV_CMD_REQUEST_MESSAGE, math.inf) == M.MAV_RESULT_DENIED
     assert g.command(31337) == M.MAV_RESULT_UNSUPPORTED
-    assert g.command_int(192, 99, p2=1, x=10**9, y=0, z=nan) == M.MAV_RESULT_DENIED
+    assert g.command_int(MavCmd.DO_REPOSITION, 99, p2=1, x=10**9, y=0, z=nan) == M.MAV_RESULT_DENIED
     g.conn.mav.param_set_send(1, 1, b"TKOFF_ALT", nan, M.MAV_PARAM_TYPE_REAL32)
     g.conn.mav.param_set_send(1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32)
     g.conn.mav.param_request_read_send(1, 1, b"", 999)

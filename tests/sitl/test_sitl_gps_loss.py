@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from sitl.autopilot import MavResult, Mode
+from protocol.ardupilot import MavResult, PlaneMode
 from sitl.cli_vehicles import add_arguments
 from sitl.faults import FaultPlan, GpsLoss, parse_gps_loss
 from sitl.mavlink_server import MSG_GLOBAL_POSITION_INT, MSG_GPS_RAW_INT, Swarm
@@ -33,7 +33,7 @@ def test_gps_loss_drops_the_fix_then_restores_it() -> None:
     assert (raw.fix_type, raw.satellites_visible, raw.lat, raw.lon) == (1, 0, 0, 0)
     assert gpi.lat != 0 and gpi.lon != 0  # the estimate goes on
     # Modes that need a position still work, as on an EKF dead-reckoning on airspeed.
-    assert v.ap.set_mode(Mode.LOITER, sw.now) == MavResult.ACCEPTED
+    assert v.ap.set_mode(PlaneMode.LOITER, sw.now) == MavResult.ACCEPTED
     sw.advance(15.0)
     assert v.build(MSG_GPS_RAW_INT).fix_type == 3
     assert not faults.gps_lost(1, 15.0) and faults.gps_lost(1, 14.99) and not faults.gps_lost(2, 12.0)

@@ -9,6 +9,8 @@ import pytest
 from conftest import SPEEDUP, fly_to_altitude, wait_until
 from pymavlink import mavutil
 
+from protocol.ardupilot import MavCmd
+
 M = mavutil.mavlink
 pytestmark = pytest.mark.integration
 
@@ -107,14 +109,14 @@ def test_takeoff_then_guided_slews(swarm_factory, gcs_factory) -> None:
     # Refused outside GUIDED (here TAKEOFF, then LOITER).
     assert g.set_mode(12) == 0
     g.wait_msg("HEARTBEAT", lambda m: m.custom_mode == 12)
-    assert g.command(43000, 0, 26) == M.MAV_RESULT_FAILED
-    assert g.command(43001, 0, 0, 0, 0, 0, 0, 50) == M.MAV_RESULT_FAILED
-    assert g.command(43002, 0, 90, 5) == M.MAV_RESULT_FAILED
+    assert g.command(MavCmd.GUIDED_CHANGE_SPEED, 0, 26) == M.MAV_RESULT_FAILED
+    assert g.command(MavCmd.GUIDED_CHANGE_ALTITUDE, 0, 0, 0, 0, 0, 0, 50) == M.MAV_RESULT_FAILED
+    assert g.command(MavCmd.GUIDED_CHANGE_HEADING, 0, 90, 5) == M.MAV_RESULT_FAILED
     assert g.set_mode(15) == 0
     g.wait_msg("HEARTBEAT", lambda m: m.custom_mode == 15)
-    assert g.command(43002, 0, 270, 5) == 0
-    assert g.command(43000, 0, 28, 0) == 0
-    assert g.command_int(43001, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, z=50.0) == 0
+    assert g.command(MavCmd.GUIDED_CHANGE_HEADING, 0, 270, 5) == 0
+    assert g.command(MavCmd.GUIDED_CHANGE_SPEED, 0, 28, 0) == 0
+    assert g.command_int(MavCmd.GUIDED_CHANGE_ALTITUDE, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, z=50.0) == 0
     t0 = g.msg("GLOBAL_POSITION_INT").time_boot_ms
     # Envelope: 180 deg of turn at ~27 deg bank, +6 m/s at a 3 s lag, +20 m at 4 m/s: 25 s.
     g.wait_msg("GLOBAL_POSITION_INT", lambda m: m.time_boot_ms - t0 > 25000, timeout=10)
@@ -127,7 +129,7 @@ def test_takeoff_then_guided_slews(swarm_factory, gcs_factory) -> None:
     g.wait_msg("GLOBAL_POSITION_INT", lambda m: m.time_boot_ms - t0 > 55000, timeout=10)
     m = g.msg("GLOBAL_POSITION_INT")
     assert abs((course_deg(m) - 270.0 + 180.0) % 360.0 - 180.0) < 3.0
-    assert g.command(192, 0, 0, 0, 0, 43.57, 1.48, 50) == M.MAV_RESULT_UNSUPPORTED  # as LONG
+    assert g.command(MavCmd.DO_REPOSITION, 0, 0, 0, 0, 43.57, 1.48, 50) == M.MAV_RESULT_UNSUPPORTED  # as LONG
 
 
 def test_gcs_failsafe_fires_when_heartbeats_stop(swarm_factory, gcs_factory) -> None:

@@ -23,8 +23,8 @@ from pathlib import Path
 import pytest
 from support import wait_until
 
+from protocol.ardupilot import PlaneMode
 from protocol.keys import write_key_file
-from sitl.autopilot import Mode
 from sitl.mavlink_server import Swarm, SwarmThread, start_in_thread
 from sitl.ports import free_ports
 
@@ -175,7 +175,7 @@ def test_bad_input_is_refused_before_connecting(case: str, stub: SwarmThread, tm
     assert_refused(r, status, *words)
     after = snapshot(stub)
     assert after == before  # no connection, no message; still disarmed, mode unchanged
-    assert after[2] is False and after[3] == Mode.MANUAL
+    assert after[2] is False and after[3] == PlaneMode.MANUAL
 
 
 class Listener:
@@ -278,7 +278,7 @@ def test_autopilot_outside_the_team_is_refused_without_a_word_sent(stub: SwarmTh
     conns, received, armed, mode = snapshot(stub, 4)
     assert conns == before[0] + 1  # it listened...
     assert received == before[1]  # ...and said nothing: not even a heartbeat to arm the GCS failsafe
-    assert (armed, mode) == (False, Mode.MANUAL)
+    assert (armed, mode) == (False, PlaneMode.MANUAL)
 
 
 def test_no_autopilot_gives_up_at_the_connect_timeout(tmp_path: Path, key_file: Path) -> None:

@@ -24,9 +24,9 @@ import pytest
 from support import wait_until
 
 from onboard.mission import load
+from protocol.ardupilot import MavCmd, PlaneMode
 from protocol.keys import write_key_file
 from protocol.shared.zenoh_session import loopback_config_text
-from sitl.autopilot import Mode
 from sitl.faults import FaultPlan
 from sitl.mavlink_server import Swarm, SwarmThread, start_in_thread
 from sitl.ports import free_ports
@@ -36,7 +36,7 @@ pytestmark = pytest.mark.integration
 ROOT = Path(__file__).resolve().parents[3]
 MISSION = ROOT / "examples" / "paper.toml"
 SPEEDUP = 10.0
-GUIDED_CHANGE = (43000, 43001, 43002)
+GUIDED_CHANGE = (MavCmd.GUIDED_CHANGE_SPEED, MavCmd.GUIDED_CHANGE_ALTITUDE, MavCmd.GUIDED_CHANGE_HEADING)
 # ArduPlane's GCS failsafe as the README has operators set it: heartbeats from MAV_GCS_SYSID
 # (the daemon's --gcs-sysid, 255) feed it; FS_LONG_TIMEOUT s without one -> FS_LONG_ACTN 1, RTL.
 FAILSAFE_PARAMS = {"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1, "FS_LONG_TIMEOUT": 5.0, "MAV_GCS_SYSID": 255}
@@ -97,7 +97,7 @@ class Flight:
 
     def in_phase_1(self) -> None:
         # Take-off (settle, arm, climb) and the leg to WP0 take about 45 simulated seconds.
-        self.wait(lambda: self.mode() == Mode.GUIDED and "phase 0 -> 1: at WP0" in self.events(), 120,
+        self.wait(lambda: self.mode() == PlaneMode.GUIDED and "phase 0 -> 1: at WP0" in self.events(), 120,
                   "GUIDED in phase 1")
 
     def close(self) -> None:
@@ -129,7 +129,7 @@ def test_sigterm_leaves_the_aircraft_in_loiter(flight: Flight) -> None:
     flight.in_phase_1()
     flight.proc.send_signal(signal.SIGTERM)
     assert flight.proc.wait(timeout=5) == 0, flight.out.read_text()[-2000:]
-    assert flight.mode() == Mode.LOITER
+    assert flight.mode() == PlaneMode.LOITER
     assert "daemon stopping: LOITER" in flight.events()
     summary = json.loads((flight.logs / "daemon-1.json").read_text())
     assert summary["ticks"] > 100 and summary["phases"][-1][0] == 1
@@ -143,16 +143,16 @@ def test_sigkill_brings_the_aircraft_home_through_the_gcs_failsafe(flight_with_g
     # Control: with the daemon alive, three failsafe timeouts pass without the failsafe.
     t0 = f.now
     hb0 = f.call(lambda: f.v.stats.received_by_type.get("HEARTBEAT", 0))
-    f.wait(lambda: ap.failsafe or f.mode() != Mode.GUIDED or f.now >= t0 + 3 * timeout, 3 * timeout,
+    f.wait(lambda: ap.failsafe or f.mode() != PlaneMode.GUIDED or f.now >= t0 + 3 * timeout, 3 * timeout,
            "three failsafe timeouts")
-    assert not ap.failsafe and f.mode() == Mode.GUIDED
+    assert not ap.failsafe and f.mode() == PlaneMode.GUIDED
     heartbeats = f.call(lambda: f.v.stats.received_by_type.get("HEARTBEAT", 0)) - hb0
     assert heartbeats >= 3 * timeout * 0.8  # about 1 Hz of the autopilot's clock, from sysid 255
 
     f.proc.kill()  # no clean-up, no LOITER: only the autopilot can save the aircraft now
     f.proc.wait(5)
     t_kill = f.now
-    f.wait(lambda: f.mode() == Mode.RTL, timeout + 2.0, "RTL from the GCS failsafe", daemon=False)
+    f.wait(lambda: f.mode() == PlaneMode.RTL, timeout + 2.0, "RTL from the GCS failsafe", daemon=False)
     t_rtl, last_hb = f.call(lambda: (f.h.swarm.now, ap._gcs_last_seen))
     assert ap.failsafe
     assert last_hb >= t_kill - 1.5  # the daemon heartbeated until it died...
@@ -174,12 +174,12 @@ def test_telemetry_lost_then_back(flight: Flight) -> None:
     # Silence while deaf: no command and no heartbeat reached the (cut) link.
     lost_in = f.call(lambda: dict(stats.dropped_in_by_type))
     assert sum(lost_in.values()) == heard_before, f"sent while lost: {lost_in}"
-    assert f.mode() == Mode.GUIDED  # the GCS failsafe is off here: the aircraft flew on
+    assert f.mode() == PlaneMode.GUIDED  # the GCS failsafe is off here: the aircraft flew on
 
     f.call(lambda: f.faults.restore_link(1))
     wait_until(lambda: "telemetry back" in f.events(), 5.0, "telemetry back", check=f.alive)
     f.wait(lambda: f.guided_commands() > cmds_before + 3, 10.0, "GUIDED commands again")
-    assert f.mode() == Mode.GUIDED
+    assert f.mode() == PlaneMode.GUIDED
     refused = f.call(lambda: [k for k in stats.rejected if k.startswith("command 4300")])
     assert not refused  # the setpoints after the loss are accepted: nothing stale or out of mode
 
@@ -189,14 +189,14 @@ def test_gps_fix_lost_hands_over_to_loiter(flight: Flight) -> None:
     f.in_phase_1()
     t_loss = f.now
     f.call(lambda: f.faults.gps_loss(1, at=f.h.swarm.now, until=f.h.swarm.now + 10.0))
-    f.wait(lambda: f.mode() != Mode.GUIDED, 2.0, "LOITER after the GPS loss")
-    assert f.mode() == Mode.LOITER
+    f.wait(lambda: f.mode() != PlaneMode.GUIDED, 2.0, "LOITER after the GPS loss")
+    assert f.mode() == PlaneMode.LOITER
     assert f.now - t_loss <= 2.0 + 0.5  # the poll itself may lag a few simulated tenths
     f.wait(lambda: "position invalid: LOITER" in f.events(), 2.0, "the event logged")
     cmds = f.guided_commands()
     # The fix comes back after 10 s: the daemon respects LOITER rather than fighting for GUIDED.
     f.wait(lambda: f.now >= t_loss + 15.0, 15.0, "the fix back and 5 s more")
-    assert f.mode() == Mode.LOITER
+    assert f.mode() == PlaneMode.LOITER
     assert f.guided_commands() == cmds
 
 
@@ -212,13 +212,13 @@ def test_gcs_abort_rtl_reaches_the_autopilot(flight: Flight) -> None:
         capture_output=True, text=True, timeout=60, cwd=ROOT,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    f.wait(lambda: f.mode() == Mode.RTL, 3.0, "RTL after abort --rtl")
+    f.wait(lambda: f.mode() == PlaneMode.RTL, 3.0, "RTL after abort --rtl")
     assert "operator abort_rtl epoch 1" in f.events()
     # The daemon no longer flies it: RTL is the autopilot's, and no GUIDED setpoint follows.
     cmds = f.guided_commands()
     t = f.now
     f.wait(lambda: f.now >= t + 5.0, 5.0, "5 s in RTL")
-    assert f.mode() == Mode.RTL and f.guided_commands() == cmds
+    assert f.mode() == PlaneMode.RTL and f.guided_commands() == cmds
 
 
 def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(flight: Flight) -> None:
@@ -231,7 +231,7 @@ def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(fligh
     f.proc.wait(5)
     t_kill = f.now
     f.wait(lambda: f.now >= t_kill + 90.0, 95.0, "90 s after the kill", daemon=False)
-    assert f.mode() == Mode.GUIDED and not f.v.ap.failsafe
+    assert f.mode() == PlaneMode.GUIDED and not f.v.ap.failsafe
     mission = load(MISSION)
     lat, lon, alt = f.call(f.v.ap.truth)
     e, n, _ = mission.origin.to_enu(lat, lon, alt)
@@ -269,7 +269,7 @@ def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
         th = threading.Thread(target=fly, daemon=True)
         th.start()
         v = h.swarm.vehicle(1)
-        wait_until(lambda: d.core is not None and d.core.manager.phase >= 1 and int(v.ap.mode) == Mode.GUIDED,
+        wait_until(lambda: d.core is not None and d.core.manager.phase >= 1 and int(v.ap.mode) == PlaneMode.GUIDED,
                    140 / SPEEDUP + 10, "GUIDED in phase 1", check=lambda: None if th.is_alive() else pytest.fail(
                        f"daemon stopped: {failure}"))
 
@@ -279,6 +279,6 @@ def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
         d.core.step = broken  # type: ignore[method-assign]
         th.join(15.0)
         assert not th.is_alive() and failure and isinstance(failure[0], ZeroDivisionError)
-        assert int(v.ap.mode) == Mode.LOITER
+        assert int(v.ap.mode) == PlaneMode.LOITER
     finally:
         h.stop()

@@ -23,6 +23,7 @@ import pytest
 from support import wait_until
 
 from onboard.mission import load
+from protocol.ardupilot import MavCmd
 from protocol.commander import Commander
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
@@ -133,7 +134,7 @@ def test_three_daemons_fly_the_mission_to_phase_4(team: Team) -> None:
         assert order == [0, 1, 2, 3, 4], f"sysid {sysid} phases {summary['phases']}"
         assert summary["ticks"] > 500
         # Arming may be refused until the pre-arm checks pass; a GUIDED setpoint never should be.
-        assert set(summary["command_nacks"]) <= {"400"}, summary["command_nacks"]
+        assert set(summary["command_nacks"]) <= {str(MavCmd.COMPONENT_ARM_DISARM.value)}, summary["command_nacks"]
         # Nothing malformed, forged or replayed between honest daemons. States judged too old or
         # early by 1 s of simulated time (100 ms of wall time at 10x on a loaded machine) may be.
         rej = summary["rejected"]

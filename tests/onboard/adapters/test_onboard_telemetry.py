@@ -11,6 +11,7 @@ from onboard.adapters.daemon import AutopilotClock
 from onboard.adapters.mavlink_link import MavlinkUrlError, check_url
 from onboard.adapters.telemetry import TelemetryFusion
 from onboard.mission import Origin
+from protocol.ardupilot import MavCmd
 
 ORIGIN = Origin(43.5637, 1.48, 150.0)
 UNIX0 = 1_700_000_000.0
@@ -378,14 +379,14 @@ class _Wire:
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
 def test_non_finite_commands_are_refused_counted_and_logged_once(bad: float, caplog) -> None:
     from onboard.adapters.mavlink_link import LinkConfig, MavlinkLink
-    from onboard.agent.core import MavCommand
+    from onboard.agent.interface import MavCommand
 
     link = MavlinkLink(LinkConfig("tcp:127.0.0.1:5760"))
     link.conn = _Wire()
-    speed = MavCommand(43000, (0.0, bad, 0.0, 0.0, 0.0, 0.0, 0.0))  # GUIDED_CHANGE_SPEED
-    heading = MavCommand(43002, (0.0, bad, 5.0, 0.0, 0.0, 0.0, 0.0))
-    reposition = MavCommand(192, (0.0, 0.0, 0.0, 0.0, bad, 1.48, 100.0), is_int=True)
-    far = MavCommand(192, (0.0, 0.0, 0.0, 0.0, 400.0, 1.48, 100.0), is_int=True)  # x beyond int32
+    speed = MavCommand(MavCmd.GUIDED_CHANGE_SPEED, (0.0, bad, 0.0, 0.0, 0.0, 0.0, 0.0))  # GUIDED_CHANGE_SPEED
+    heading = MavCommand(MavCmd.GUIDED_CHANGE_HEADING, (0.0, bad, 5.0, 0.0, 0.0, 0.0, 0.0))
+    reposition = MavCommand(MavCmd.DO_REPOSITION, (0.0, 0.0, 0.0, 0.0, bad, 1.48, 100.0), is_int=True)
+    far = MavCommand(MavCmd.DO_REPOSITION, (0.0, 0.0, 0.0, 0.0, 400.0, 1.48, 100.0), is_int=True)  # x beyond int32
     with caplog.at_level("ERROR", logger="vlswarm.mavlink"):
         for _ in range(5):
             for c in (speed, heading, reposition, far):
@@ -395,7 +396,7 @@ def test_non_finite_commands_are_refused_counted_and_logged_once(bad: float, cap
     assert link.conn.data == b""  # not a byte
     assert link.sent == 0 and sum(link.refused.values()) == 22 and len(link.refused) == 6
     assert len(caplog.records) == 6  # once per reason
-    assert link.send_command(1, MavCommand(43000, (0.0, 15.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
+    assert link.send_command(1, MavCommand(MavCmd.GUIDED_CHANGE_SPEED, (0.0, 15.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
     assert link.sent == 1 and len(link.conn.data) > 0
 
 

@@ -123,7 +123,8 @@ def test_core_with_the_shared_values_equals_the_core_without(mission, n):
     its peers' positions: the commands are those of recomputing them (a Decision without them)."""
     from dataclasses import replace
 
-    from onboard.agent.core import AgentCore, OwnState
+    from onboard.agent.core import AgentCore
+    from onboard.agent.interface import OwnState
     from onboard.mission import Team
 
     m = replace(mission, team=Team(mission.team.name, tuple(range(1, n + 1))))

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.agent.core import guided_command
+from onboard.agent.interface import guided_command
 from onboard.law.commands import acceleration_to_command
 from onboard.law.wind import WindEstimator, air_velocity, ground_speed, speed_window, wind_from_meteo
 from onboard.mission import AutopilotLink, Envelope, MissionError, loads
