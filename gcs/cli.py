@@ -26,12 +26,14 @@ from dataclasses import dataclass
 from typing import Any, Final, NoReturn
 
 from protocol import keyspace
-from protocol.ardupilot import PlaneMode
 from protocol.commander import DEFAULT_OPERATOR_ID, Commander, CommandResult
+from protocol.epochs import fresh_epoch
 from protocol.errors import REASONS, ProtocolError
 from protocol.flags import Flag, condition_bits, waypoint_index
 from protocol.keys import resolve_key
-from protocol.messages import MODE_UNKNOWN, AckResult, CommandCode, Health
+from protocol.messages import AckResult, CommandCode, Health
+from protocol.readiness import mode_name
+from protocol.readiness import not_ready_reason as not_ready_reason_of
 from protocol.shared.cliargs import OneLineParser, positive, sysid
 from protocol.shared.zenoh_session import ZenohSettings, loopback_settings, open_session
 
@@ -43,10 +45,6 @@ DEFAULT_WAIT_S: Final[float] = 3.0
 SETTLE_S: Final[float] = 0.5  # listen at least this long: links to the agents come up one by one
 
 EXIT_OK, EXIT_NONE_HEARD, EXIT_USAGE, EXIT_NOT_READY, EXIT_NOT_ACKED = 0, 1, 2, 3, 4
-
-#: ArduPlane custom_mode numbers (docs/design.md, "The aircraft interface: ArduPlane GUIDED").
-MODES: Final[dict[int, str]] = {int(m): m.name for m in PlaneMode if m != PlaneMode.INITIALISING}
-GUIDED: Final[int] = PlaneMode.GUIDED
 
 
 @dataclass(frozen=True)
@@ -60,42 +58,19 @@ class GcsConfig:
 
 
 # ---------------------------------------------------------------------- readiness
-def mode_name(mode: int | None) -> str:
-    """ArduPlane mode name, the number if unknown, "?" if not reported."""
-    if mode is None or mode == MODE_UNKNOWN:
-        return "?"
-    return MODES.get(mode, str(mode))
-
-
 def not_ready_reason(agent: AgentView | None) -> str | None:
     """Why ``agent`` is not ready for ``go`` (None: ready).
 
-    Ready means phase 1 with READY set -- and, to be safe, nothing that contradicts it: no HOLD
-    flag, and if a status was heard, GUIDED with live telemetry.
+    The rule is protocol/readiness.py's; here only what was heard, and how long ago.
     """
     if agent is None or agent.state is None:
         return "no state heard"
     if not agent.fresh:  # a token alone proves nothing: its last word may be long out of date
         return f"no state heard for {agent.heard_s or 0:.1f} s"
     st, status = agent.state, agent.status
-    flags = condition_bits(st.flags)
-    if st.phase == 0:
-        return "phase 0: taking off"
-    if st.phase >= 2:
-        return f"phase {st.phase}: already past the waiting phase"
-    mode = None if status is None else status.mode
-    if Flag.HOLD in flags or (mode is not None and mode != MODE_UNKNOWN and mode != GUIDED):
-        holding = ", daemon holding" if Flag.HOLD in flags else ""
-        return f"not in GUIDED (mode {mode_name(mode)}{holding})"
-    if status is not None and not Health(status.health) & Health.TELEMETRY:
-        return "telemetry lost"
-    if Flag.ON_CIRCLE not in flags:
-        return "not on the circle"
-    if Flag.PATTERN not in flags:
-        return "not in the splay pattern yet"
-    if Flag.READY not in flags:
-        return "settling (criteria must hold for the dwell time)"
-    return None
+    if status is None:
+        return not_ready_reason_of(st.phase, st.flags)
+    return not_ready_reason_of(st.phase, st.flags, status.mode, status.health)
 
 
 def readiness(view: SwarmView, sysids: Sequence[int]) -> dict[int, str | None]:
@@ -260,7 +235,7 @@ def _send(conf: GcsConfig, session: Any, view: SwarmView, code: CommandCode, tar
           timeout: float) -> CommandResult:  # fmt: skip
     with Commander(session, conf.swarm, conf.key, sender=conf.operator_id, clock=view.clock.now) as commander:
         # The view has followed the states from the start: no need for the commander to learn epochs.
-        epoch = max(view.max_epoch(), commander.current_epoch()) + 1
+        epoch = fresh_epoch(view.max_epoch(), commander.current_epoch())
         return commander.send(code, targets, timeout=timeout, epoch=epoch)
 
 

@@ -7,7 +7,8 @@ logs, so rows may come unsorted, with gaps, or with empty fields: all of that is
 file that cannot be read as the format says raises :class:`ReportError`, which the CLI turns
 into one line on stderr and exit status 2.
 
-Only stdlib, numpy, pymap3d and matplotlib here: nothing imports ``onboard`` or ``sitl``.
+Only stdlib, numpy, pymap3d, matplotlib and the run directory's schema (protocol/report_schema.py)
+here: nothing imports ``onboard`` or ``sitl``.
 """
 
 from __future__ import annotations
@@ -24,20 +25,18 @@ from typing import Any
 import numpy as np
 import pymap3d
 
+from protocol.report_schema import REPORT_JSON, TICKS_CSV, TRUTH_COLUMNS, TRUTH_CSV
+
 HELP = "write the flight report (Fig. 6-8 plots and a summary) of a run directory"
 
-REPORT_JSON = "report.json"
-TRUTH_CSV = "truth.csv"
-TICKS_CSV = "ticks.csv"
 SUMMARY_TXT = "summary.txt"
 TRAJECTORIES_PNG = "trajectories.png"
 DISTANCE_PNG = "distance_to_vl.png"
 POTENTIAL_PNG = "potential.png"
 OUTPUTS = (TRAJECTORIES_PNG, DISTANCE_PNG, POTENTIAL_PNG, SUMMARY_TXT)
 
-TRUTH_COLUMNS = ("t", "sysid", "lat", "lon", "alt_m")
-# The columns the report reads; a producer may write more (sitl.report.TICK_COLUMNS has them all)
-# or in another order, so they are found by name.
+# The columns the report reads, found by name: a producer writes them all
+# (protocol.report_schema.TICK_COLUMNS), in any order.
 TICK_COLUMNS_USED = ("t", "sysid", "phase", "vl_x", "vl_y", "r0", "potential", "potential_min")
 
 PHASE_NAMES = {0: "take-off", 1: "wait", 2: "transition", 3: "formation", 4: "mission"}

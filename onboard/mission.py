@@ -19,7 +19,7 @@ import pymap3d
 from protocol.errors import KeyspaceError
 from protocol.keyspace import SWARM_RULE, check_swarm
 
-G = 9.80665
+G = 9.80665  # m/s², standard gravity; the stub aircraft (sitl/model.py) flies with this one too
 log = logging.getLogger("vlswarm.mission")
 
 # Bounds of a mission that makes physical sense for a small fixed-wing team; a value outside

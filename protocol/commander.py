@@ -23,6 +23,7 @@ from typing import Any, Final
 from protocol.shared.zenoh_session import undeclare_all
 
 from . import keyspace
+from .epochs import fresh_epoch
 from .errors import CodecError
 from .freshness import ClockConfig, FreshnessConfig, Receiver
 from .messages import Ack, AckResult, AgentState, CommandCode, OperatorCommand
@@ -167,7 +168,7 @@ class Commander:
         if epoch is None:
             with self._cond:
                 self._cond.wait_for(lambda: want <= self._states.keys(), timeout=learn_s)
-                epoch = max(self._epoch_seen, self._last_epoch) + 1
+                epoch = fresh_epoch(self._epoch_seen, self._last_epoch)
         if not 1 <= epoch <= MAX_EPOCH:
             raise ValueError(f"epoch {epoch} outside 1..{MAX_EPOCH}")
         with self._cond:

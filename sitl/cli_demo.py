@@ -32,6 +32,7 @@ from protocol.commander import Commander
 from protocol.flags import Flag
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
+from protocol.readiness import ready_for_go
 from protocol.shared.zenoh_session import DEFAULT_BASE_PORT, ZenohSettings, loopback_config_text, open_session
 from sitl.arduplane import (
     ArduPlaneError,
@@ -50,7 +51,7 @@ from sitl.truth import TruthRecorder
 
 HELP = "the whole mission with real processes: stub vehicles, N vl-onboard daemons, Zenoh, vl-gcs go"
 
-READY, COMPLETE = Flag.READY, Flag.COMPLETE
+COMPLETE = Flag.COMPLETE
 TAIL_S = 10.0  # simulated seconds flown after the route is complete
 
 
@@ -243,10 +244,10 @@ class Demo:
                 for k in range(1, n + 1):
                     s = states.get(k)
                     cells.append(f"{k}: -" if s is None else
-                                 f"{k}: P{s.phase}{' ready' if s.phase == 1 and s.flags & READY else ''}")
+                                 f"{k}: P{s.phase}{' ready' if ready_for_go(s.phase, s.flags) else ''}")
                 print(f"  [{t:6.0f} s simulated, {time.monotonic() - self.t_start:5.0f} s wall]  " + "  ".join(cells),
                       flush=True)
-            if len(states) == n and not go_sent and all(s.phase == 1 and s.flags & READY for s in states.values()):
+            if len(states) == n and not go_sent and all(ready_for_go(s.phase, s.flags) for s in states.values()):
                 go_tries += 1
                 print("  every agent ready: vl-gcs go", flush=True)
                 r = subprocess.run([*gcs, "go", "--timeout", "10"], capture_output=True, text=True, timeout=60)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pymap3d
 
-G = 9.80665  # m/s², standard gravity
+from onboard.mission import G  # standard gravity: one value for the aircraft and the law
 
 
 @dataclass(slots=True)

@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 import pymap3d
 
-from onboard.adapters.ticklog import TICK_COLUMNS, tick_row
+from onboard.adapters.ticklog import tick_row
 from onboard.law.guidance import mission_area, turn_radius
 from onboard.mission import Mission
 from protocol.errors import REASONS
+from protocol.report_schema import REPORT_JSON, TICK_COLUMNS, TICKS_CSV, TRUTH_COLUMNS, TRUTH_CSV
 
 
 def neighbour_errors(P: np.ndarray, d0: float) -> np.ndarray:
@@ -223,20 +224,20 @@ class FlightRecord:
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
         rep = self.report()
-        (d / "report.json").write_text(json.dumps(rep, indent=1, default=_json_default))
+        (d / REPORT_JSON).write_text(json.dumps(rep, indent=1, default=_json_default))
         t, P = self.positions()
         o = self.mission.origin
         sysids = self.mission.team.sysids
-        with (d / "truth.csv").open("w", newline="") as f:
+        with (d / TRUTH_CSV).open("w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["t", "sysid", "lat", "lon", "alt_m"])
+            w.writerow(TRUTH_COLUMNS)
             if len(t):
                 lat, lon, alt = pymap3d.enu2geodetic(P[:, :, 0], P[:, :, 1], P[:, :, 2], o.lat, o.lon, o.alt)
                 for i in range(len(t)):
                     for k, s in enumerate(sysids):
                         if P[i, k, 3] > 0.5:
                             w.writerow([f"{t[i]:.1f}", s, f"{lat[i, k]:.8f}", f"{lon[i, k]:.8f}", f"{alt[i, k]:.2f}"])
-        with (d / "ticks.csv").open("w", newline="") as f:
+        with (d / TICKS_CSV).open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(TICK_COLUMNS)
             w.writerows(self.ticks)

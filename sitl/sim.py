@@ -15,8 +15,10 @@ import numpy as np
 
 from onboard.agent.core import AgentCore, Tick
 from onboard.agent.interface import AttitudeTarget, OwnState
-from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
+from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable
 from onboard.mission import Mission, Team
+from protocol.epochs import fresh_epoch
+from protocol.readiness import ready_for_go
 from sitl.autopilot import Autopilot
 from sitl.model import ideal_params, wind_components
 from sitl.report import FlightRecord
@@ -295,11 +297,9 @@ class Simulation:
         live = [a for a in self.agents if a.alive(now) and a.last is not None]
         if len(live) < sum(1 for a in self.agents if a.alive(now)):
             return
-        if not live or not all(
-            a.last.decision.phase == Phase.WAIT and a.last.decision.flags & Flag.READY for a in live
-        ):
+        if not live or not all(ready_for_go(a.last.decision.phase, a.last.decision.flags) for a in live):
             return
-        epoch = max(a.last.decision.epoch for a in live) + 1
+        epoch = fresh_epoch(*(a.last.decision.epoch for a in live))
         self.go_epoch = epoch
         self.record.event(now, 0, f"operator go (epoch {epoch})")
         for a in live:
@@ -317,7 +317,7 @@ class Simulation:
             return
         if now < self._abort_due:
             return
-        epoch = max(a.last.decision.epoch for a in live) + 1
+        epoch = fresh_epoch(*(a.last.decision.epoch for a in live))
         self.aborted_at = now
         self.go_epoch = None  # the operator may give `go` again once the team is ready
         self.record.event(now, 0, f"operator abort (epoch {epoch})")

@@ -10,8 +10,10 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+from protocol.report_schema import TRUTH_COLUMNS
+
 TRUTH_PERIOD = 0.1  # s: 10 Hz
-COLUMNS = ("t", "sysid", "lat", "lon", "alt_m")
+COLUMNS = TRUTH_COLUMNS
 
 
 class TruthRecorder:

@@ -5,9 +5,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]  # the repository
+PAPER = ROOT / "examples" / "paper.toml"  # the paper's mission (Table I, Section IV-B)
 
 
 def wait_until(cond: Callable[[], bool], timeout: float, what: str, check: Callable[[], None] = lambda: None) -> None:

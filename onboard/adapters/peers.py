@@ -36,6 +36,7 @@ from types import TracebackType
 from typing import Any, Final
 
 from protocol import keyspace
+from protocol.epochs import supersedes
 from protocol.errors import REASONS, CodecError, KeyspaceError, LinkError
 from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
 from protocol.messages import (
@@ -491,7 +492,7 @@ class PeerLink:
                 self._reject(CodecError("foreign", f"another agent claims our sysid {msg.sysid}"))
                 return
             self._peers[msg.sysid] = (msg, now)
-            if msg.epoch > self._epoch.epoch and msg.command != CommandCode.NONE:
+            if supersedes(msg.epoch, self._epoch.epoch) and msg.command != CommandCode.NONE:
                 # We missed the command (or joined late): follow the authenticated peer.
                 self._epoch = EpochInfo(msg.epoch, CommandCode(msg.command), msg.sysid, "peer", now)
                 log.info("epoch %d (%s) adopted from peer %d", msg.epoch, self._epoch.command.name,
@@ -514,7 +515,7 @@ class PeerLink:
                 self._extra["ignored"] += 1
                 return
             self._extra["commands"] += 1
-            advances = msg.epoch > self._epoch.epoch
+            advances = supersedes(msg.epoch, self._epoch.epoch)
             if advances:
                 self._epoch = EpochInfo(msg.epoch, CommandCode(msg.code), msg.sender, "operator", now)
                 self._commands.append(msg)

@@ -11,11 +11,9 @@ from typing import Any
 
 import numpy as np
 
-TICK_COLUMNS: tuple[str, ...] = (
-    "t", "sysid", "phase", "epoch", "flags", "x", "y", "z", "vx", "vy", "vl_x", "vl_y", "r", "r0",
-    "potential", "potential_min", "acc_x", "acc_y", "cmd_airspeed", "cmd_course", "cmd_alt", "N", "M",
-    "airspeed", "roll", "cmd_roll", "turn_eff",
-)
+from protocol.report_schema import TICK_COLUMNS
+
+__all__ = ["TICK_COLUMNS", "tick_row"]
 
 
 def tick_row(now: float, sysid: int, own: Any, tick: Any) -> tuple:

@@ -26,6 +26,7 @@ import numpy as np
 from onboard.law import coordination as co
 from onboard.law import guidance
 from onboard.mission import Mission
+from protocol.epochs import command_of_phase, supersedes
 from protocol.flags import WP_SHIFT, Flag
 
 
@@ -283,13 +284,13 @@ class PhaseManager:
         epoch, phase = c.epoch[live], c.phase[live]
 
         # 1. Operator command with a fresh epoch.
-        if command is not None and command.epoch > self.epoch:
+        if command is not None and supersedes(command.epoch, self.epoch):
             self._new_epoch(command.epoch, command.kind, events, "operator")
         # 2. A newer epoch seen in a peer's state: follow it as if commanded (the first such).
         if live.size:
             j = int(np.argmax(epoch))
-            if epoch[j] > self.epoch:
-                kind = CommandKind.GO if phase[j] >= Phase.TRANSITION else CommandKind.ABORT
+            if supersedes(int(epoch[j]), self.epoch):
+                kind = CommandKind(command_of_phase(int(phase[j])))
                 self._new_epoch(int(epoch[j]), kind, events, f"peer {int(c.sysid[live[j]])}")
         # 3. Phase 0 ends by the autopilot's own procedure (the daemon says when).
         if self.phase == Phase.TAKEOFF and takeoff_done:
