@@ -4,14 +4,16 @@
 
 For N = 3, 10, 100, 1000 agents in the splay (M = N, K = pattern_gains(N)) it prints the median
 time of
-  - one agent's control step: `law_flight` (the flight-simplified law the daemon runs) and the
-    full law (3) through `accelerations(..., agents=[k])`;
+  - one agent's control step: `law_flight` (the flight-simplified law of Section IV-B, the row
+    the core asks of `accelerations(..., agents=[k], simplified=True)`) and the full law (3)
+    through `accelerations(..., agents=[k])`;
   - the all-agents gradient `potential_gradient` (order parameters, O(N·M));
   - the naive double sum `potential_gradient_naive` (O(N²·M)). At N = 1000 that is 1e9 terms,
     so unless --full-naive is given it is timed on the first M' = 20 harmonics and scaled by
     M/M' (each harmonic costs the same N×N sine), and the cell is marked "~ (extrapolated)".
-Then the targets of issue 2, measured in this same run: the all-agents gradient at N = M = 300
-at least 20x faster than the naive sum, and one agent's step at N = 3 under 100 µs.
+Then the targets (docs/design.md, "Performance targets"), measured in this same run: the
+all-agents gradient at N = M = 300 at least 20x faster than the naive sum, and one agent's step
+at N = 3 under 100 µs.
 Timings never gate CI; --strict only turns a FAIL into exit status 1.
 """
 

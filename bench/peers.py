@@ -13,7 +13,7 @@ Figures: delivery ratio (states received by each agent from each other agent / s
 sent, over the measurement window), one-way latency p50/p99/max (receiver's clock minus the
 state's millisecond timestamp: includes up to +-0.5 ms of rounding), and CPU per agent
 (worker processes' user+system time over the window divided by the agents they host; the
-router's own CPU is printed apart). Targets (issue 4): delivery >= 99.9 %, p99 < 20 ms.
+router's own CPU is printed apart). Targets (docs/design.md, "Performance targets"): delivery >= 99.9 %, p99 < 20 ms.
 
     .venv/bin/python bench/peers.py [--agents 50] [--procs 4] [--duration 10] [--topology router]
 """

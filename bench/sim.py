@@ -1,6 +1,7 @@
 """Lockstep simulator speed: simulated seconds per wall second for N = 3, 10, 100.
 
-Targets (issue 5): >= 100x real time at N = 3, >= 5x at N = 100. The N = 3 row flies the whole
+Targets (docs/design.md, "Performance targets"): >= 100x real time at N = 3, >= 5x at N = 100.
+The N = 3 row flies the whole
 paper mission. Larger teams fly the paper mission scaled to their size -- altitude layers 3 m
 apart (so that take-off is over in about a minute) and a waiting circle long enough for 20 m
 between neighbours -- for ``--horizon`` simulated seconds, most of them on the waiting circle,

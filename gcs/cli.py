@@ -289,14 +289,8 @@ def cmd_abort(conf: GcsConfig, args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """Delegate to :mod:`gcs.report` (imported only now: it pulls in matplotlib)."""
-    try:
-        report = importlib.import_module("gcs.report")
-    except ModuleNotFoundError as e:
-        if e.name not in ("gcs.report",):
-            raise
-        print("vl-gcs report: error: gcs.report is not installed in this version", file=sys.stderr)
-        return EXIT_USAGE
+    """Delegate to :mod:`gcs.report`, imported only now: the other commands need none of it."""
+    report = importlib.import_module("gcs.report")
     parser = OneLineParser(prog="vl-gcs report", description="write the plots and summary of a run")
     report.add_arguments(parser)
     return int(report.main(parser.parse_args(args.report_argv)))

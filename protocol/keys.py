@@ -173,7 +173,7 @@ def resolve_key(
     insecure: bool = False,
     env: Mapping[str, str] | None = None,
 ) -> bytes:
-    """What a daemon or the GCS does at start-up (issue 4).
+    """What a daemon or the GCS does at start-up.
 
     A key file or ``$VLSWARM_KEY`` if there is one (a bad one is an error even with
     ``insecure``: a typo must not silently downgrade a swarm); with neither, raise

@@ -1,26 +1,20 @@
 """``vl-sitl``: command-line entry point with pluggable subcommands.
 
-Each subcommand lives in its own module, registered in :data:`SUBCOMMANDS` (name ->
-module path). A module provides ``add_arguments(parser)`` and ``main(args) -> int`` and
-an optional ``HELP`` string. A registered module that does not exist yet, or lacks those
-two functions (``sim`` and ``demo`` are added later by their own modules), is simply not
-offered. Flag errors print a
-single line naming the flag and exit with status 2, never a traceback.
+Each subcommand lives in its own module, registered in :data:`SUBCOMMANDS`; a module provides
+``add_arguments(parser)``, ``main(args) -> int`` and ``HELP``. Flag errors print a single line
+naming the flag and exit with status 2, never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
+from types import ModuleType
 
 from protocol.shared.cliargs import OneLineParser
+from sitl import cli_demo, cli_sim, cli_vehicles
 
-SUBCOMMANDS: dict[str, str] = {
-    "vehicles": "sitl.cli_vehicles",
-    "sim": "sitl.cli_sim",
-    "demo": "sitl.cli_demo",
-}
+SUBCOMMANDS: dict[str, ModuleType] = {"vehicles": cli_vehicles, "sim": cli_sim, "demo": cli_demo}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,15 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="vl-sitl", description="vlswarm simulation tools")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
-    for name, modpath in SUBCOMMANDS.items():
-        try:
-            mod = importlib.import_module(modpath)
-        except ModuleNotFoundError as e:
-            if e.name == modpath:  # not written yet: do not offer it
-                continue
-            raise
-        if not (hasattr(mod, "add_arguments") and hasattr(mod, "main")):
-            continue  # a library module, not (yet) a subcommand
+    for name, mod in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=getattr(mod, "HELP", None),
                            description=getattr(mod, "HELP", None))
         mod.add_arguments(p)

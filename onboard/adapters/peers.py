@@ -1,6 +1,6 @@
 """The peer link: the onboard Zenoh adapter between the daemon and the rest of the swarm.
 
-What it does (issue 4):
+What it does:
 
 * publishes the agent's signed state (:meth:`PeerLink.publish_state`, called by the daemon at
   each 10 Hz tick) on ``vlswarm/<swarm>/state/<sysid>``;

@@ -449,10 +449,3 @@ def test_report_delegates_to_gcs_report(capsys: pytest.CaptureFixture[str], monk
     assert (seen[0].dir, seen[0].dpi) == ("out/run1", 90)
     code, _, err = gcs(capsys, "report", "out", "--dpi", "many")
     _one_line_error(code, err, "--dpi")
-
-
-def test_report_missing_module_is_a_clear_error(capsys: pytest.CaptureFixture[str],
-                                                monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
-    monkeypatch.setitem(sys.modules, "gcs.report", None)  # import raises ModuleNotFoundError
-    code, _, err = gcs(capsys, "report", "some/dir")
-    _one_line_error(code, err, "gcs.report")

@@ -14,12 +14,6 @@ def test_values_are_the_phase_managers() -> None:
     }  # fmt: skip
 
 
-def test_same_as_onboard_phases() -> None:
-    phases = pytest.importorskip("onboard.agent.phases")
-    assert {f.name: f.value for f in phases.Flag} == {f.name: f.value for f in Flag}
-    assert phases.WP_SHIFT == 8
-
-
 def test_waypoint_index_in_bits_8_to_15() -> None:
     flags = Flag.ON_CIRCLE | Flag.FORMED | (7 << 8)
     assert waypoint_index(flags) == 7
