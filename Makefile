@@ -14,12 +14,18 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q
 
-# The edit-test loop: ruff and the pure tiers (no process, no socket), well under a minute.
+# The edit-test loop, well under a minute: ruff, mypy and the unit tier (no process, no socket,
+# no whole-mission simulation): the law, the agent, the mission file, the protocol, the layering.
+UNIT := tests/test_layering.py tests/onboard/law tests/onboard/agent tests/onboard/test_onboard_mission.py \
+	tests/protocol tests/onboard/adapters/test_peers_unit.py tests/gcs/test_gcs_swarmclock.py \
+	tests/sitl/test_sitl_model.py tests/sitl/test_sitl_report_schema.py
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not integration and not arduplane" tests/onboard/law tests/onboard/agent tests/onboard/test_onboard_mission.py tests/protocol tests/onboard/adapters/test_peers_unit.py tests/gcs/test_gcs_swarmclock.py
+	$(BIN)/mypy
+	$(BIN)/python -m pytest -q -m "not integration and not arduplane" $(UNIT)
 
 # The mission on real ArduPlane SITL (VLSWARM_ARDUPLANE names the binary; .ci/run sets it).
 test-arduplane: $(STAMP)
@@ -30,6 +36,7 @@ demo: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 bench: $(STAMP)
 	for b in bench/*.py; do $(BIN)/python $$b || exit 1; done

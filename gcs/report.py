@@ -236,6 +236,12 @@ def _stats_line(st: Any) -> str:
     return f"median {_m(st.get('median'))}, p95 {_m(st.get('p95'))}, max {_m(st.get('max'))}"
 
 
+def _section(rep: dict[str, Any], key: str) -> dict[str, Any]:
+    """A section of report.json that should be an object; empty if it is missing or is not."""
+    v = rep.get(key)
+    return v if isinstance(v, dict) else {}
+
+
 def summary_text(data: RunData) -> str:
     """A short human summary of report.json."""
     rep, geo = data.report, data.geometry
@@ -254,7 +260,7 @@ def summary_text(data: RunData) -> str:
     for s, hist in sorted(data.agent_phases.items()):
         lines.append(f"  sysid {s}: " + ", ".join(f"{p}@{t:.1f}" for p, t in hist))
 
-    f = rep.get("formation") if isinstance(rep.get("formation"), dict) else {}
+    f = _section(rep, "formation")
     lines.append(f"phase-4 pair error |d_ij - d0|: {_stats_line(f.get('pair_error_m'))}")
     lines.append(f"phase-4 radius error |r - r0|: {_stats_line(f.get('radius_error_m'))}")
 
@@ -267,14 +273,14 @@ def summary_text(data: RunData) -> str:
         verdict = "PASS" if sep >= safety else "FAIL"
         lines.append(f"min separation {sep:.1f} m vs safety {safety:.1f} m: {verdict}")
 
-    pot = rep.get("potential") if isinstance(rep.get("potential"), dict) else {}
+    pot = _section(rep, "potential")
     parts = []
-    for p, v in sorted(pot.items()):
+    for ph, v in sorted(pot.items()):
         if isinstance(v, dict) and all(isinstance(v.get(k), int | float) for k in ("final", "minimum")):
-            parts.append(f"phase {p} {v['final']:.4f} vs U* {v['minimum']:.4f} (gap {v['final'] - v['minimum']:.4f})")
+            parts.append(f"phase {ph} {v['final']:.4f} vs U* {v['minimum']:.4f} (gap {v['final'] - v['minimum']:.4f})")
     lines.append("potential final vs minimum: " + ("; ".join(parts) if parts else "n/a"))
 
-    rej = rep.get("rejected") if isinstance(rep.get("rejected"), dict) else {}
+    rej = _section(rep, "rejected")
     counts = {k: v for k, v in rej.items() if isinstance(v, int)}
     lines.append(f"rejected messages: {sum(counts.values())}"
                  + (" (" + ", ".join(f"{k} {v}" for k, v in counts.items()) + ")" if counts else ""))

@@ -271,7 +271,7 @@ class SwarmView:
                 self._unjudged += 1
                 return
             try:
-                msg = self._rx.accept(data, round(self.clock.now() * 1000))  # type: ignore[arg-type]
+                msg = self._rx.accept(data, round(self.clock.now() * 1000))
             except CodecError:
                 return  # counted by the receiver (stale, future, replay)
             if isinstance(msg, AgentState):

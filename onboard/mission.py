@@ -467,9 +467,9 @@ def _build(doc: dict[str, Any]) -> Mission:
         if isinstance(v, float) and v > MAX_GAIN:
             raise MissionError(f"gains.{g.name} = {v}: above {MAX_GAIN:g}, not a gain this controller "
                                "can fly (a unit or exponent typo?)")
-    for g in ("K_r", "K_rdot", "K_theta", "K_pattern", "vl_max_accel"):
-        if getattr(gains, g) <= 0:
-            raise MissionError(f"gains.{g} = {getattr(gains, g)}: must be positive (Theorem 2.2)")
+    for name in ("K_r", "K_rdot", "K_theta", "K_pattern", "vl_max_accel"):
+        if getattr(gains, name) <= 0:
+            raise MissionError(f"gains.{name} = {getattr(gains, name)}: must be positive (Theorem 2.2)")
     safety = _dataclass(Safety, doc.get("safety", {}), "safety")
     _positive(safety, "safety", ("radius", "gain", "min_separation", "vertical_margin"))
     if safety.horizon_s < 0:

@@ -277,10 +277,10 @@ class VehicleServer:
         elif t == "PARAM_REQUEST_READ":
             if self._for_us(m.target_system):
                 names = ap.param_names()
-                name = m.param_id if m.param_index < 0 else (
+                asked = m.param_id if m.param_index < 0 else (
                     names[m.param_index] if m.param_index < len(names) else None)
-                if name is not None and ap.get_param(name) is not None:
-                    self._send(client, self._param_msg(name))
+                if asked is not None and ap.get_param(asked) is not None:
+                    self._send(client, self._param_msg(asked))
                 else:
                     self._reject(f"unknown parameter {m.param_id!r}/{m.param_index}")
         elif t == "PARAM_SET":
@@ -316,8 +316,11 @@ class VehicleServer:
         names = self.ap.param_names()
         name = PARAM_ALIASES.get(name, name)
         idx = names.index(name) if index is None else index
+        value = self.ap.get_param(name)
+        if value is None:
+            raise KeyError(f"no parameter {name}")
         return mav.MAVLink_param_value_message(
-            name.encode(), float(self.ap.get_param(name)), self.ap.param_type(name),
+            name.encode(), float(value), self.ap.param_type(name),
             len(names), idx)
 
     def _ack(self, client: Client, command: int, result: int, m) -> None:

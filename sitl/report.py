@@ -281,7 +281,7 @@ def record_from_logs(mission: Mission, truth_csv: Path, log_dir: Path, epoch: fl
                 rec.ticks.append(row)
     rec.ticks.sort(key=lambda r: (r[0], r[1]))
     for row in rec.ticks:
-        hist = rec.phases.setdefault(row[1], [])
+        hist = rec.phases.setdefault(int(row[1]), [])
         if not hist or hist[-1][0] != row[2]:
             hist.append([row[2], row[0]])
     for path in sorted(log_dir.glob("events-*.jsonl")):

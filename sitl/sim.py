@@ -295,11 +295,12 @@ class Simulation:
         if self.go_epoch is not None:
             return
         live = [a for a in self.agents if a.alive(now) and a.last is not None]
+        last = [a.last.decision for a in live if a.last is not None]
         if len(live) < sum(1 for a in self.agents if a.alive(now)):
             return
-        if not live or not all(ready_for_go(a.last.decision.phase, a.last.decision.flags) for a in live):
+        if not live or not all(ready_for_go(d.phase, d.flags) for d in last):
             return
-        epoch = fresh_epoch(*(a.last.decision.epoch for a in live))
+        epoch = fresh_epoch(*(d.epoch for d in last))
         self.go_epoch = epoch
         self.record.event(now, 0, f"operator go (epoch {epoch})")
         for a in live:
@@ -311,13 +312,14 @@ class Simulation:
     def _maybe_abort(self, now: float, phase: int) -> None:
         """`vl-gcs abort` 10 s into ``phase``: every agent back to Phase 1, then a fresh `go`."""
         live = [a for a in self.agents if a.alive(now) and a.last is not None]
+        last = [a.last.decision for a in live if a.last is not None]
         if self._abort_due is None:
-            if live and all(a.last.decision.phase >= phase for a in live):
+            if live and all(d.phase >= phase for d in last):
                 self._abort_due = now + 10.0
             return
         if now < self._abort_due:
             return
-        epoch = fresh_epoch(*(a.last.decision.epoch for a in live))
+        epoch = fresh_epoch(*(d.epoch for d in last))
         self.aborted_at = now
         self.go_epoch = None  # the operator may give `go` again once the team is ready
         self.record.event(now, 0, f"operator abort (epoch {epoch})")

@@ -119,6 +119,7 @@ class PeerTable(list):
     """
 
     __slots__ = ("_columns",)
+    _columns: PeerColumns
 
     def columns(self) -> PeerColumns:
         try:
@@ -407,7 +408,7 @@ class PhaseManager:
         if self.phase == Phase.WAIT:
             ok = bool(flags & _ON_CIRCLE and flags & _PATTERN)
             tm.ready_since = _held(tm.ready_since, ok, now)
-            if ok and now - tm.ready_since >= t.dwell_s:
+            if ok and _dwelt(tm.ready_since, now) >= t.dwell_s:
                 flags |= _READY
         if setting.holding:
             return flags
@@ -419,7 +420,7 @@ class PhaseManager:
         elif self.phase == Phase.TRANSITION:
             ok = f["max_r"] <= t.radius_tol and f["spread"] <= math.radians(t.sync_spread_deg)
             tm.synced_since = _held(tm.synced_since, ok, now)
-            if ok and now - tm.synced_since >= t.dwell_s:
+            if ok and _dwelt(tm.synced_since, now) >= t.dwell_s:
                 flags |= _SYNCED
                 if not behind():
                     self._enter(Phase.FORMATION, events, "synchronized")
@@ -428,7 +429,7 @@ class PhaseManager:
             lone = setting.N == 1
             ok = bool(f["max_r"] <= (t.radius_tol if lone else t.formation_tol) and flags & _PATTERN)
             tm.formed_since = _held(tm.formed_since, ok, now)
-            if ok and now - tm.formed_since >= t.dwell_s:
+            if ok and _dwelt(tm.formed_since, now) >= t.dwell_s:
                 flags |= _FORMED
                 arc = guidance.arc_to(m.waiting.center.as_tuple(), v.X[k] if lone else v.vl.pos,
                                       self._x_d, m.waiting.direction)
@@ -534,3 +535,8 @@ def _held(since: float | None, ok: bool, now: float) -> float | None:
     if not ok:
         return None
     return now if since is None else since
+
+
+def _dwelt(since: float | None, now: float) -> float:
+    """How long a criterion has held (since ``_held`` started it); -inf if it does not hold."""
+    return -math.inf if since is None else now - since

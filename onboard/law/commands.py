@@ -21,9 +21,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import StrEnum
+from typing import Any
 
-from numpy.typing import ArrayLike
-
+from onboard.law.coordination import Vector
 from onboard.mission import AutopilotLink, Envelope, G
 
 
@@ -61,7 +61,7 @@ def _deg360(a: float) -> float:
 
 
 def acceleration_to_command(
-    acc: ArrayLike, vel: ArrayLike, airspeed: float, altitude: float,
+    acc: Vector, vel: Vector, airspeed: float, altitude: float,
     envelope: Envelope, link: AutopilotLink, heading: float | None = None,
     turn_efficiency: float = 1.0,
 ) -> GuidedCommand:
@@ -77,7 +77,7 @@ def acceleration_to_command(
     V = math.hypot(vx, vy)
     ax, ay = float(acc[0]), float(acc[1])
     as_heading = heading is not None and airspeed >= 1.0
-    if as_heading:
+    if as_heading and heading is not None:  # (as_heading implies the heading)
         # The air velocity; its horizontal part (the climb is not the wind's).
         Va = math.sqrt(max(airspeed * airspeed - float(vel[2]) ** 2, 1.0)) if len(vel) > 2 else airspeed
         vx, vy, V = Va * math.sin(heading), Va * math.cos(heading), Va
@@ -234,7 +234,7 @@ class CommandBudget:
             self._tokens -= 1.0
             out.append(kind)
         if out:
-            upd = {}
+            upd: dict[str, Any] = {}
             if Setpoint.COURSE in out:
                 upd.update(course_deg=cmd.course_deg, t_course=now, heading=cmd.heading)
             if Setpoint.AIRSPEED in out:

@@ -13,28 +13,37 @@ Notation is the paper's: ``theta`` phases about the VL, ``r0`` and ``omega0`` th
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
+# A point or velocity read by index (a tuple or an array), never broadcast.
+Vector = Sequence[float] | np.ndarray
 
 # Below this distance to the VL the polar frame is meaningless (u_theta divides by r).
 R_MIN = 1.0
 
 
 class LawGains(Protocol):
-    """The gains the laws read (onboard.mission.Gains provides them)."""
+    """The gains the laws read (onboard.mission.Gains provides them), read-only."""
 
-    K_r: float
-    K_rdot: float
-    K_rtheta: float
-    K_theta: float
-    K_thetadot: float
-    K_thetad: float
+    @property
+    def K_r(self) -> float: ...
+    @property
+    def K_rdot(self) -> float: ...
+    @property
+    def K_rtheta(self) -> float: ...
+    @property
+    def K_theta(self) -> float: ...
+    @property
+    def K_thetadot(self) -> float: ...
+    @property
+    def K_thetad(self) -> float: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -248,9 +257,17 @@ def accelerations(
     m = _harmonic_numbers(M)
     p = order_parameters(theta, M) if p is None else np.asarray(p)
     Ek = harmonics(theta[idx], M)
-    dU = -((Kv / m) @ (np.conj(p)[:, None] * Ek).imag)
+    dU: Any = -((Kv / m) @ (np.conj(p)[:, None] * Ek).imag)
 
     g = gains
+    # Floats for one agent, arrays for several: the same formulas serve both.
+    r: Any
+    th: Any
+    r_dot: Any
+    th_dot: Any
+    rs: Any
+    cos: Callable[[Any], Any]
+    sin: Callable[[Any], Any]
     if idx.size == 1:
         # One agent (the core's case): the same formulas on floats, which are the same IEEE
         # operations as numpy's (sin and cos included) at a tenth of the cost of 1-element arrays.

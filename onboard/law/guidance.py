@@ -14,7 +14,7 @@ from itertools import pairwise
 import numpy as np
 from numpy.typing import ArrayLike
 
-from onboard.law.coordination import Array, PlainGains, accelerations
+from onboard.law.coordination import Array, PlainGains, Vector, accelerations
 from onboard.mission import Mission
 
 
@@ -120,7 +120,7 @@ def departure_point(center: ArrayLike, R0: float, direction: float, wp1: ArrayLi
     return c + R0 * np.array([math.cos(phi), math.sin(phi)])
 
 
-def arc_to(center: ArrayLike, pos: ArrayLike, target: ArrayLike, direction: float) -> float:
+def arc_to(center: ArrayLike, pos: Vector, target: Vector, direction: float) -> float:
     """Angle (rad, in [0, 2pi)) still to fly along the circle from pos to target."""
     c = np.asarray(center, dtype=float)
     a = math.atan2(pos[1] - c[1], pos[0] - c[0])
@@ -136,7 +136,7 @@ class RouteProgress:
     done: bool
 
 
-def route_progress(vl_pos: ArrayLike, waypoints: list[tuple[float, float]] | tuple, index: int,
+def route_progress(vl_pos: Vector, waypoints: list[tuple[float, float]] | tuple, index: int,
                    acceptance_radius: float) -> RouteProgress:
     """Advance to the next waypoint once the VL is within the acceptance radius of the current."""
     n = len(waypoints)
