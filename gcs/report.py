@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import pymap3d
 
+from protocol.errors import VlswarmError
 from protocol.report_schema import REPORT_JSON, TICKS_CSV, TRUTH_COLUMNS, TRUTH_CSV
 
 HELP = "write the flight report (Fig. 6-8 plots and a summary) of a run directory"
@@ -42,7 +43,7 @@ TICK_COLUMNS_USED = ("t", "sysid", "phase", "vl_x", "vl_y", "r0", "potential", "
 PHASE_NAMES = {0: "take-off", 1: "wait", 2: "transition", 3: "formation", 4: "mission"}
 
 
-class ReportError(Exception):
+class ReportError(VlswarmError):
     """A run directory that cannot be reported on; the message names the file and the problem."""
 
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import pymap3d
 
-from protocol.errors import KeyspaceError
+from protocol.errors import KeyspaceError, VlswarmError
 from protocol.keyspace import SWARM_RULE, check_swarm
 
 G = 9.80665  # m/s², standard gravity; the stub aircraft (sitl/model.py) flies with this one too
@@ -38,7 +38,7 @@ REMOVED_KEYS = {
 }
 
 
-class MissionError(ValueError):
+class MissionError(VlswarmError, ValueError):
     """A mission file that cannot be flown; the message names the key and the value."""
 
 

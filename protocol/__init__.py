@@ -5,7 +5,7 @@ Depends on nothing else of vlswarm. The codec (:mod:`protocol.messages`,
 :mod:`protocol.commander` touch Zenoh, and import it lazily.
 """
 
-from .errors import REASONS, CodecError, KeyspaceError, LinkError, ProtocolError, SwarmKeyError
+from .errors import REASONS, CodecError, KeyspaceError, LinkError, ProtocolError, SwarmKeyError, VlswarmError
 from .freshness import Freshness, FreshnessConfig, Receiver
 from .messages import (
     STATE_SIZE,
@@ -53,6 +53,7 @@ __all__ = [
     "Signer",
     "Status",
     "SwarmKeyError",
+    "VlswarmError",
     "decode",
     "encode",
 ]

@@ -20,7 +20,12 @@ from typing import Final
 REASONS: Final[tuple[str, ...]] = ("decode", "auth", "foreign", "future", "stale", "replay")
 
 
-class ProtocolError(Exception):
+class VlswarmError(Exception):
+    """The root of every error vlswarm raises of its own (here because every package may import
+    :mod:`protocol`): ``except VlswarmError`` catches ours and nothing else's."""
+
+
+class ProtocolError(VlswarmError):
     """Base class of every error raised by :mod:`protocol`."""
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from onboard.adapters.telemetry import NO_ORIGIN_DEG
+from protocol.errors import VlswarmError
 from sitl.truth import TruthRecorder
 
 NO_ORIGIN_E7 = NO_ORIGIN_DEG * 1e7  # GLOBAL_POSITION_INT's lat/lon units
@@ -41,7 +42,7 @@ PR_SET_PDEATHSIG = 1
 ENV_BINARY = "VLSWARM_ARDUPLANE"  # the binary the ArduPlane test tier and `make` look for
 
 
-class ArduPlaneError(Exception):
+class ArduPlaneError(VlswarmError):
     """ArduPlane SITL cannot be run here (no binary, no namespace, an instance died)."""
 
 

@@ -42,6 +42,7 @@ from onboard.agent.interface import Action, AttitudeTarget, OwnState, set_mode
 from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
 from onboard.mission import Mission
 from protocol.ardupilot import MavCmd, MavResult, PlaneMode
+from protocol.errors import VlswarmError
 from protocol.messages import CommandCode, EventCode, Health
 from protocol.shared.zenoh_session import ZenohSettings
 
@@ -50,7 +51,7 @@ log = logging.getLogger("vlswarm.onboard")
 TICK_MIN = 0.09  # s of autopilot time: a faster position stream is not a faster loop
 
 
-class DaemonError(Exception):
+class DaemonError(VlswarmError):
     """The daemon cannot start (no autopilot, wrong sysid, ...); the message says why."""
 
 

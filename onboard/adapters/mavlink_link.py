@@ -22,6 +22,7 @@ from pymavlink import mavutil
 
 from onboard.agent.interface import MavCommand
 from protocol.ardupilot import ParamType
+from protocol.errors import VlswarmError
 
 log = logging.getLogger("vlswarm.mavlink")
 
@@ -50,7 +51,7 @@ _URL_FORMS = (
 )
 
 
-class MavlinkUrlError(ValueError):
+class MavlinkUrlError(VlswarmError, ValueError):
     """A --mavlink URL pymavlink would not understand."""
 
 
