@@ -39,7 +39,7 @@ from onboard.adapters.telemetry import TelemetryFusion
 from onboard.adapters.ticklog import TICK_COLUMNS, tick_row
 from onboard.agent.core import AgentCore, Tick
 from onboard.agent.interface import Action, AttitudeTarget, OwnState, set_mode
-from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
+from onboard.agent.phases import CommandKind, EventKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
 from onboard.mission import Mission
 from protocol.ardupilot import MavCmd, MavResult, PlaneMode
 from protocol.errors import VlswarmError
@@ -49,6 +49,11 @@ from protocol.shared.zenoh_session import ZenohSettings
 log = logging.getLogger("vlswarm.onboard")
 
 TICK_MIN = 0.09  # s of autopilot time: a faster position stream is not a faster loop
+
+
+# The phase manager's events as published. Being left alone changes the law flown (alone, an
+# agent holds or is its own VL), so it goes out as a phase change, as the phase changes do.
+_EVENT_CODES = {EventKind.PHASE: EventCode.PHASE_CHANGE, EventKind.ALONE: EventCode.PHASE_CHANGE}
 
 
 class DaemonError(VlswarmError):
@@ -356,7 +361,7 @@ class Daemon:
         if not self._phases or self._phases[-1][0] != d.phase:
             self._phases.append([int(d.phase), round(now, 2)])
         for e in d.events:
-            self._event(EventCode.PHASE_CHANGE if "phase" in e else EventCode.INFO, e)
+            self._event(_EVENT_CODES.get(e.kind, EventCode.INFO), e)
         alone = bool(d.flags & Flag.ALONE) and d.phase >= Phase.WAIT
         if alone != self._alone:
             self._alone = alone

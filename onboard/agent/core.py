@@ -110,15 +110,16 @@ class AgentCore:
         acc = co.accelerations(
             d.team_pos, d.team_vel, d.vl.pos, d.vl.vel, d.vl.acc, M=s.M, K=K, r0=s.r0,
             omega0=s.omega0, gains=m.gains, constraint=constraint, simplified=m.gains.simplified,
-            agents=[k], polar_state=d.polar, p=d.order,
+            agents=[k], polar_state=None if d.cache is None else d.cache.polar,
+            p=None if d.cache is None else d.cache.order,
         )[0]
         if s.omega0 != 0.0:
             if m.gains.simplified:
                 acc = _turn_feedforward(acc, d.team_pos[k] - d.vl.pos, d.team_vel[k] - d.vl.vel, s.omega0)
             acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
                              V0, m.autopilot.tau_course)
-        if d.peer_pos is not None:
-            others, others_vel = d.peer_pos, d.peer_vel
+        if d.cache is not None and d.cache.peer_pos is not None:
+            others, others_vel = d.cache.peer_pos, d.cache.peer_vel
         else:
             live = live_peers(peers, self.sysid, m.peers.timeout)
             others = np.array([extrapolated(p) for p in live])

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 from itertools import chain
 
 import numpy as np
@@ -43,6 +43,41 @@ class Phase(IntEnum):
 _ON_CIRCLE, _PATTERN, _READY, _SYNCED, _FORMED, _COMPLETE, _ALONE = (
     int(f) for f in (Flag.ON_CIRCLE, Flag.PATTERN, Flag.READY, Flag.SYNCED, Flag.FORMED, Flag.COMPLETE, Flag.ALONE)
 )
+
+
+class VirtualLeaderKind(StrEnum):
+    """Which VL a phase's law is about (Table I)."""
+
+    BEACON = "beacon"  # X_c, the waiting circle's centre (or a lone agent's own centre)
+    CENTROID = "centroid"  # the team's centre of mass, Eq. (8)
+
+
+class VlMotion(StrEnum):
+    """How the VL moves (Table I): u_d of Eq. (9)."""
+
+    NONE = "none"
+    CIRCLING = "circling"  # about X_c (Phase 3)
+    WAYPOINTS = "waypoints"  # along the route (Phase 4)
+
+
+class EventKind(StrEnum):
+    """What an agent event tells: the daemon publishes each kind with its EventCode."""
+
+    PHASE = "phase"  # a phase change ("phase 1 -> 2: ...")
+    ALONE = "alone"  # left alone in Phases 2-4: it holds, or flies on as its own VL
+    EPOCH = "epoch"  # a command epoch noted during the take-off
+    WAYPOINT = "waypoint"  # the VL reached a route waypoint
+
+
+class AgentEvent(str):
+    """An event of a tick: its text (what is logged and shown, and compares as a str) and its kind."""
+
+    kind: EventKind
+
+    def __new__(cls, kind: EventKind, text: str) -> AgentEvent:
+        event = super().__new__(cls, text)
+        event.kind = kind
+        return event
 
 
 class CommandKind(IntEnum):
@@ -148,8 +183,8 @@ class Setting:
     M: int
     r0: float
     omega0: float
-    vl: str  # "beacon" (X_c) or "centroid" (Eq. 8)
-    vl_motion: str  # "none", "circling" or "waypoints"
+    vl: VirtualLeaderKind
+    vl_motion: VlMotion
     constraint: tuple[int, float] | None  # (sysid j, theta_d) of Corollary 2.4
     # Alone in Phases 2-4 under safety.lone = "hold": no criterion of its own moves it on.
     holding: bool = False
@@ -158,6 +193,20 @@ class Setting:
     @property
     def N(self) -> int:
         return len(self.members)
+
+
+@dataclass(frozen=True, slots=True)
+class DecisionCache:
+    """What the phase manager computed on its way that the controller would otherwise compute
+    again (O(N·M)). A performance cache, not part of the decision: without it (None) the core
+    computes the same values itself (tests/onboard/agent/test_agent_phases.py)."""
+
+    # The polar state (2) of the team about the VL, (r, theta, r_dot, theta_dot) in
+    # setting.members order, and the order parameters p_1..p_M of its phases (those of ``potential``).
+    polar: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    order: np.ndarray
+    peer_pos: np.ndarray | None = None  # (K, 3) every live peer's position, extrapolated
+    peer_vel: np.ndarray | None = None  # (K, 3) their velocities, in the same order
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,14 +221,8 @@ class Decision:
     team_vel: np.ndarray
     potential: float
     potential_min: float
-    events: tuple[str, ...] = ()
-    # What the controller would otherwise compute again (O(N·M)): the polar state (2) of the
-    # team about the VL, (r, theta, r_dot, theta_dot) in setting.members order, and the order
-    # parameters p_1..p_M of its phases (those of ``potential``).
-    polar: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
-    order: np.ndarray | None = None
-    peer_pos: np.ndarray | None = None  # (K, 3) every live peer's position, extrapolated
-    peer_vel: np.ndarray | None = None  # (K, 3) their velocities, in the same order
+    events: tuple[AgentEvent, ...] = ()
+    cache: DecisionCache | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -279,7 +322,7 @@ class PhaseManager:
         takeoff_done: bool = False,
     ) -> Decision:
         m = self.mission
-        events: list[str] = []
+        events: list[AgentEvent] = []
         c = peer_columns(peers)
         live = np.flatnonzero((c.age <= m.peers.timeout) & (c.sysid != self.sysid))  # live_peers()
         epoch, phase = c.epoch[live], c.phase[live]
@@ -332,15 +375,15 @@ class PhaseManager:
         if alone != self._alone:
             self._alone = alone
             if alone:
-                events.append(f"alone in phase {self.phase}: " + (
+                events.append(AgentEvent(EventKind.ALONE, f"alone in phase {self.phase}: " + (
                     "holds (safety.lone = hold)" if v.setting.holding
-                    else "flies on as its own virtual leader (safety.lone = route)"))
+                    else "flies on as its own virtual leader (safety.lone = route)")))
         flags |= min(self.wp_index, 255) << WP_SHIFT
         return Decision(
             phase=self.phase, epoch=self.epoch, flags=int(flags), wp_index=self.wp_index,
             setting=v.setting, vl=v.vl, team_pos=v.X, team_vel=v.V, potential=v.U,
-            potential_min=v.U_star, events=tuple(events), polar=v.polar, order=v.p,
-            peer_pos=peer_pos, peer_vel=peer_vel,
+            potential_min=v.U_star, events=tuple(events),
+            cache=DecisionCache(v.polar, v.p, peer_pos, peer_vel),
         )
 
     def _view(self, own: Kinematics, members: _Members) -> _View:
@@ -381,7 +424,7 @@ class PhaseManager:
         self._last_setting = (key, s)
         return s
 
-    def _criteria(self, now: float, v: _View, members: _Members, events: list[str]) -> int:
+    def _criteria(self, now: float, v: _View, members: _Members, events: list[AgentEvent]) -> int:
         """Flags of this tick, and the transitions whose criteria hold."""
         m = self.mission
         t = m.transitions
@@ -439,7 +482,7 @@ class PhaseManager:
             wps = [w.as_tuple() for w in m.route.waypoints]
             prog = guidance.route_progress(v.vl.pos, wps, self.wp_index, m.route.acceptance_radius)
             if prog.index != self.wp_index:
-                events.append(f"waypoint {prog.index} reached")
+                events.append(AgentEvent(EventKind.WAYPOINT, f"waypoint {prog.index} reached"))
             self.wp_index = prog.index
             if prog.done:
                 flags |= _COMPLETE
@@ -465,32 +508,33 @@ class PhaseManager:
             hold = m.safety.lone == "hold"
             wps = m.route.waypoints
             if self.phase == Phase.MISSION and not hold and self.wp_index < len(wps):
-                return Setting(self.phase, tuple(members), 1, 0.0, 0.0, "centroid", "waypoints", None)
+                return Setting(self.phase, tuple(members), 1, 0.0, 0.0, VirtualLeaderKind.CENTROID,
+                               VlMotion.WAYPOINTS, None)
             centre = None  # X_c: the waiting circle in Phases 2-3
             if self.phase == Phase.MISSION:  # the waypoint flown to under "hold", else the last
                 centre = wps[min(self.wp_index, len(wps) - 1)].as_tuple()
             return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
-                           "beacon", "none", None, hold, centre)
+                           VirtualLeaderKind.BEACON, VlMotion.NONE, None, hold, centre)
         if self.phase <= Phase.WAIT or splay:
             M = m.waiting.M if (m.waiting.M and N % m.waiting.M == 0) else N
             return Setting(self.phase, tuple(members), M, m.waiting.R0, self._omega0(),
-                           "beacon", "none", None)
+                           VirtualLeaderKind.BEACON, VlMotion.NONE, None)
         if self.phase == Phase.TRANSITION:
             return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
-                           "beacon", "none", None)
+                           VirtualLeaderKind.BEACON, VlMotion.NONE, None)
         # A team of one (safety.lone = "route") is the centroid of itself: r = r0 = 0, and the
         # law reduces to the VL's guidance u_d, which it then flies.
-        motion = "circling" if self.phase == Phase.FORMATION else "waypoints"
-        return Setting(self.phase, tuple(members), N, m.formation_radius(N), 0.0, "centroid",
+        motion = VlMotion.CIRCLING if self.phase == Phase.FORMATION else VlMotion.WAYPOINTS
+        return Setting(self.phase, tuple(members), N, m.formation_radius(N), 0.0, VirtualLeaderKind.CENTROID,
                        motion, constraint)
 
     def _virtual_leader(self, s: Setting, X: np.ndarray, V: np.ndarray) -> guidance.VirtualLeader:
         m = self.mission
-        if s.vl == "beacon":
+        if s.vl == VirtualLeaderKind.BEACON:
             return self._beacon if s.center is None else guidance.beacon(s.center)
         pos, vel = co.centre_of_mass(X, V)
         g = m.gains
-        if s.vl_motion == "circling":
+        if s.vl_motion == VlMotion.CIRCLING:
             u_d = guidance.circling_acceleration(
                 pos, vel, m.waiting.center.as_tuple(), m.waiting.R0, self._omega0(),
                 g.K_vl_r, g.K_vl_v,
@@ -512,10 +556,11 @@ class PhaseManager:
                 )
         return guidance.VirtualLeader(pos, vel, u_d)
 
-    def _new_epoch(self, epoch: int, kind: CommandKind, events: list[str], by: str) -> None:
+    def _new_epoch(self, epoch: int, kind: CommandKind, events: list[AgentEvent], by: str) -> None:
         self.epoch = epoch
         if self.phase == Phase.TAKEOFF:
-            events.append(f"epoch {epoch} ({kind.name.lower()} from {by}) noted in take-off")
+            text = f"epoch {epoch} ({kind.name.lower()} from {by}) noted in take-off"
+            events.append(AgentEvent(EventKind.EPOCH, text))
             return
         target = Phase.TRANSITION if kind == CommandKind.GO else Phase.WAIT
         self.phase = Phase.WAIT  # an epoch restarts the phase sequence; go then lifts it to 2
@@ -523,10 +568,10 @@ class PhaseManager:
         self._timers = _Timers()
         self._enter(target, events, f"{kind.name.lower()} (epoch {epoch}) from {by}")
 
-    def _enter(self, phase: int, events: list[str], why: str) -> None:
+    def _enter(self, phase: int, events: list[AgentEvent], why: str) -> None:
         if phase == self.phase:
             return
-        events.append(f"phase {self.phase} -> {phase}: {why}")
+        events.append(AgentEvent(EventKind.PHASE, f"phase {self.phase} -> {phase}: {why}"))
         self.phase = int(phase)
         self._timers = _Timers()
 

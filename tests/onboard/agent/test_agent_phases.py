@@ -109,12 +109,13 @@ def test_decision_carries_the_team_the_controller_reuses(mission):
     np.testing.assert_array_equal(d.team_vel, [own.vel[:2] if s == 4 else by_id[s].kin.vel[:2]
                                                for s in d.setting.members])
     pol = co.polar(d.team_pos - d.vl.pos, d.team_vel - d.vl.vel)
-    for got, ref in zip(d.polar, pol, strict=True):
+    assert d.cache is not None
+    for got, ref in zip(d.cache.polar, pol, strict=True):
         np.testing.assert_array_equal(got, ref)
-    np.testing.assert_array_equal(d.order, co.order_parameters(pol[1], d.setting.M))
+    np.testing.assert_array_equal(d.cache.order, co.order_parameters(pol[1], d.setting.M))
     K = co.pattern_gains(d.setting.M, mission.gains.K_pattern)
     assert d.potential == co.potential(pol[1], d.setting.M, K)
-    np.testing.assert_array_equal(d.peer_pos, [extrapolated(p) for p in peers])
+    np.testing.assert_array_equal(d.cache.peer_pos, [extrapolated(p) for p in peers])
 
 
 @pytest.mark.parametrize("n", [3, 100])
@@ -133,7 +134,7 @@ def test_core_with_the_shared_values_equals_the_core_without(mission, n):
     bare = PhaseManager.step
 
     def without(self, *a, **k):
-        return replace(bare(self, *a, **k), polar=None, order=None, peer_pos=None)
+        return replace(bare(self, *a, **k), cache=None)
 
     for c in cores:
         c.manager.phase = Phase.WAIT
@@ -148,7 +149,7 @@ def test_core_with_the_shared_values_equals_the_core_without(mission, n):
         near = PeerState(2, on_circle(m, th0 + 0.175 + 0.075 * math.cos(0.3 * i), alt), 1, 0, 0, 0.1)
         peers = [near, *(peer(m, s + 1, th[s] + th0) for s in range(2, n))]
         a, b = (c.step(t, own, peers) for c in cores)
-        assert a.decision.polar is not None and b.decision.polar is None
+        assert a.decision.cache is not None and b.decision.cache is None
         np.testing.assert_allclose(a.acc, b.acc, rtol=1e-12, atol=1e-12)
         np.testing.assert_array_equal(a.avoid, b.avoid)
         assert a.command == b.command and a.actions == b.actions
