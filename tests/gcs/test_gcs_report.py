@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import PAPER, ROOT
 
 from gcs import plots
 from gcs.report import (
@@ -26,8 +27,6 @@ from gcs.report import (
 from onboard.mission import load
 from sitl.sim import SimConfig, simulate
 
-ROOT = Path(__file__).resolve().parents[2]
-PAPER = ROOT / "examples" / "paper.toml"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 N = 3
 

@@ -7,14 +7,12 @@ import dataclasses
 import json
 import math
 import tomllib
-from pathlib import Path
 from typing import Any
 
 import pytest
+from support import PAPER
 
 from onboard.mission import MissionError, load, loads
-
-PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
 
 
 def paper_doc() -> dict[str, Any]:

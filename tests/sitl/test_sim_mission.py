@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from support import PAPER
 
 from onboard.agent.phases import Phase
 from onboard.mission import load
 from sitl.sim import SimConfig, Simulation, simulate
-
-PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
 
 
 @pytest.fixture(scope="module")

@@ -10,10 +10,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from support import PAPER
 
 from onboard.agent.interface import guided_command
 from onboard.law.anticollision import avoidance_acceleration
@@ -23,7 +23,6 @@ from protocol.ardupilot import PlaneMode
 from sitl.autopilot import Autopilot
 from sitl.sim import SimConfig, simulate
 
-PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
 MARGIN = 10.0  # m beyond the turn radius at the envelope's maximum airspeed (49.3 m here)
 BOUND = 60.0  # m: that turn radius plus MARGIN, rounded up; the tests hold every excursion to it
 

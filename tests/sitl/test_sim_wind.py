@@ -11,14 +11,11 @@ airframe the circle swells downwind and Phase 1 never settles. That limit is ope
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
+from support import PAPER
 
 from onboard.mission import load
 from sitl.sim import SimConfig, simulate
-
-PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ import math
 import socket
 
 import pytest
-from conftest import wait_until
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
+from support import wait_until
 
 from protocol.ardupilot import MavCmd
 

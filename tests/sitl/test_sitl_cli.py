@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import Gcs, free_base_port
+from support import Gcs, free_base_port
 
 pytestmark = pytest.mark.integration
 

@@ -11,12 +11,12 @@ import time
 from pathlib import Path
 
 import pytest
+from support import ROOT
 
 from sitl.ports import free_ports
 
 pytestmark = pytest.mark.integration
 
-ROOT = Path(__file__).resolve().parents[2]
 PNG = b"\x89PNG\r\n\x1a\n"
 
 

@@ -9,8 +9,9 @@ import math
 import socket
 
 import pytest
-from conftest import SPEEDUP, wait_until
+from support import SPEEDUP, wait_until
 
+from protocol.ardupilot import PlaneMode
 from sitl.faults import FaultPlan
 from sitl.truth import TruthRecorder
 
@@ -40,7 +41,7 @@ def test_link_cut_silences_and_triggers_failsafe(swarm_factory, gcs_factory) -> 
     now = h.call(lambda: h.swarm.now)
     h.call(lambda: faults.cut_link(1, now))
     n = g.counts["HEARTBEAT"]
-    wait_until(lambda: h.call(lambda: h.swarm.vehicle(1).ap.mode) == 11, 20 / SPEEDUP + 5, "RTL")
+    wait_until(lambda: h.call(lambda: h.swarm.vehicle(1).ap.mode) == PlaneMode.RTL, 20 / SPEEDUP + 5, "RTL")
     assert g.counts["HEARTBEAT"] <= n + 1  # nothing came through the cut link
     h.call(lambda: faults.restore_link(1))
     g.wait_msg("HEARTBEAT", lambda m: m.custom_mode == 11, timeout=5)

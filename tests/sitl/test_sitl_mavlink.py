@@ -6,8 +6,8 @@ import math
 import time
 
 import pytest
-from conftest import SPEEDUP, fly_to_altitude, wait_until
 from pymavlink import mavutil
+from support import SPEEDUP, fly_to_altitude, wait_until
 
 from protocol.ardupilot import MavCmd
 

@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support import wait_until
+from support import PAPER, ROOT, wait_until
 
 from protocol.ardupilot import PlaneMode
 from protocol.keys import write_key_file
@@ -30,8 +30,7 @@ from sitl.ports import free_ports
 
 pytestmark = pytest.mark.integration
 
-ROOT = Path(__file__).resolve().parents[3]
-MISSION = ROOT / "examples" / "paper.toml"
+MISSION = PAPER
 
 
 @pytest.fixture(scope="module")

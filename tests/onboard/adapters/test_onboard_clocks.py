@@ -18,7 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support import wait_until
+from support import PAPER, ROOT, wait_until
 
 from gcs.cli import render
 from gcs.view import SwarmView
@@ -29,8 +29,7 @@ from sitl.cli import build_parser as sitl_parser
 from sitl.mavlink_server import Swarm, start_in_thread
 from sitl.ports import free_ports
 
-ROOT = Path(__file__).resolve().parents[3]
-MISSION = ROOT / "examples" / "paper.toml"
+MISSION = PAPER
 SPEEDUP = 5.0
 OFFSET = 3.0  # s: vehicle 2's clock ahead of vehicle 1's
 

@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from support import wait_until
+from support import PAPER, ROOT, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd, PlaneMode
@@ -33,8 +33,7 @@ from sitl.ports import free_ports
 
 pytestmark = pytest.mark.integration
 
-ROOT = Path(__file__).resolve().parents[3]
-MISSION = ROOT / "examples" / "paper.toml"
+MISSION = PAPER
 SPEEDUP = 10.0
 GUIDED_CHANGE = (MavCmd.GUIDED_CHANGE_SPEED, MavCmd.GUIDED_CHANGE_ALTITUDE, MavCmd.GUIDED_CHANGE_HEADING)
 # ArduPlane's GCS failsafe as the README has operators set it: heartbeats from MAV_GCS_SYSID

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import wait_until
+from support import PAPER, ROOT, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd
@@ -35,8 +35,7 @@ from sitl.truth import TruthRecorder
 
 pytestmark = pytest.mark.integration
 
-ROOT = Path(__file__).resolve().parents[3]
-MISSION = ROOT / "examples" / "paper.toml"
+MISSION = PAPER
 SPEEDUP = 10.0
 N = 3
 

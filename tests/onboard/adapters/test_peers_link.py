@@ -5,9 +5,10 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
+from support import ROOT, wait_until
 
 from onboard.adapters.peers import PeerLink, PeerLinkConfig
 from protocol import AgentState, CommandCode, OperatorCommand
@@ -21,15 +22,6 @@ pytestmark = pytest.mark.integration
 KEY = bytes(range(100, 132))
 SWARM = "itest"
 TEAM = frozenset({1, 2, 3, 4})
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = 5.0, what: str = "") -> None:
-    """Poll ``cond`` until true; fail after ``timeout`` s (no fixed sleeps in these tests)."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what or cond}")
-        time.sleep(0.01)
 
 
 class Swarm:
@@ -236,14 +228,12 @@ def test_killed_agent_drops_out_and_leaves(swarm: Swarm) -> None:
     """A crashed daemon (SIGKILL: no goodbye) leaves the view at once and the team soon."""
     import subprocess
     import sys
-    from pathlib import Path
 
     port = free_ports(1)[0]
-    root = Path(__file__).resolve().parents[3]
     proc = subprocess.Popen(
         [sys.executable, "-c", _AGENT_SCRIPT, SWARM, f"tcp/127.0.0.1:{port}",
          ",".join(swarm.endpoints())],
-        cwd=root,
+        cwd=ROOT,
         env={**os.environ, "VLSWARM_KEY": KEY.hex()},
     )  # fmt: skip
     try:

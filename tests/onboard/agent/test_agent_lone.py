@@ -3,18 +3,16 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from support import PAPER
 
 from onboard.agent.phases import Phase, PhaseManager
 from onboard.law import coordination as co
 from onboard.law.anticollision import avoidance_acceleration
 from onboard.law.guidance import mission_area, turn_radius
 from onboard.mission import MissionError, load, loads
-
-PAPER = Path(__file__).resolve().parents[3] / "examples" / "paper.toml"
 
 
 @pytest.fixture(scope="module")

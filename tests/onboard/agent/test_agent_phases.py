@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from support import PAPER
 
 from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, Phase, PhaseManager
 from onboard.mission import load
-
-PAPER = Path(__file__).resolve().parents[3] / "examples" / "paper.toml"
 
 
 @pytest.fixture(scope="module")
