@@ -1,7 +1,7 @@
 """The MAVLink adapter: a pymavlink connection to one autopilot, as its companion computer.
 
 Thin on purpose: it connects (retrying until a deadline), receives messages, sends the
-core's :class:`~onboard.agent.core.MavCommand` as COMMAND_LONG or COMMAND_INT, asks for the
+core's :class:`~onboard.agent.interface.MavCommand` as COMMAND_LONG or COMMAND_INT, asks for the
 telemetry streams, heartbeats, and writes the tlog. What the messages mean is
 :mod:`onboard.adapters.telemetry`'s job; what to send is :mod:`onboard.agent.core`'s.
 """

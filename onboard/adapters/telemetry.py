@@ -18,7 +18,7 @@ not a sentinel (INT32_MAX, INT16_MAX), speeds below :data:`SPEED_FACTOR` times
 altitudes within :data:`ALT_RANGE` of the origin, and a position no farther from the last one
 than those speeds allow in the time between them. A refused field is counted in
 :attr:`TelemetryFusion.rejected` under its name and the last good value stays; nothing
-non-finite reaches :class:`~onboard.agent.core.OwnState`.
+non-finite reaches :class:`~onboard.agent.interface.OwnState`.
 
 A jump of the position or of the clock may also be true (an EKF reset, a GPS time fix, a
 reboot of the autopilot): a new value is believed once a chain of samples has agreed with
