@@ -1,6 +1,6 @@
 """Benchmark of the peer link: N agents publishing 10 Hz signed states over real Zenoh.
 
-Each agent is a real :class:`onboard.peers.PeerLink` with its own Zenoh session (so every
+Each agent is a real :class:`onboard.adapters.peers.PeerLink` with its own Zenoh session (so every
 state is signed, sent, received, authenticated and checked by every other agent), the
 agents spread over a few worker processes. Topologies:
 
@@ -13,7 +13,7 @@ Figures: delivery ratio (states received by each agent from each other agent / s
 sent, over the measurement window), one-way latency p50/p99/max (receiver's clock minus the
 state's millisecond timestamp: includes up to +-0.5 ms of rounding), and CPU per agent
 (worker processes' user+system time over the window divided by the agents they host; the
-router's own CPU is printed apart). Targets (issue 4): delivery >= 99.9 %, p99 < 20 ms.
+router's own CPU is printed apart). Targets (docs/design.md, "Performance targets"): delivery >= 99.9 %, p99 < 20 ms.
 
     .venv/bin/python bench/peers.py [--agents 50] [--procs 4] [--duration 10] [--topology router]
 """
@@ -50,7 +50,7 @@ def _worker(
 ) -> None:
     import numpy as np
 
-    from onboard.peers import PeerLink, PeerLinkConfig
+    from onboard.adapters.peers import PeerLink, PeerLinkConfig
     from protocol.keyspace import sysid_of
 
     window: list[float] = [float("inf"), float("-inf")]  # [start, end] UNIX s, set by parent
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import numpy as np
 
-    from protocol.zconfig import ZenohSettings, open_session
+    from protocol.shared.zenoh_session import ZenohSettings, open_session
     from sitl.ports import free_ports
 
     n = args.agents

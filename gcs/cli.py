@@ -6,7 +6,7 @@ because a live member is not ready (``--force`` overrides); 4 a command was not 
 ACCEPTED by every target (the missing and refusing sysids are named).
 
 The GCS joins the swarm as a Zenoh peer without a listener. By default it connects to the
-loopback ports the daemons listen on by default (:func:`protocol.zconfig.loopback_settings`,
+loopback ports the daemons listen on by default (:func:`protocol.shared.zenoh_session.loopback_settings`,
 sysids 1..:data:`DEFAULT_MAX_SYSID`); anything else -- another host, TLS, a router -- is a
 ``--zenoh-config`` file, such as the ``zenoh.json5`` that ``vl-sitl demo`` writes.
 
@@ -26,13 +26,16 @@ from dataclasses import dataclass
 from typing import Any, Final, NoReturn
 
 from protocol import keyspace
-from protocol.cliargs import OneLineParser, positive, sysid
 from protocol.commander import DEFAULT_OPERATOR_ID, Commander, CommandResult
+from protocol.epochs import fresh_epoch
 from protocol.errors import REASONS, ProtocolError
 from protocol.flags import Flag, condition_bits, waypoint_index
 from protocol.keys import resolve_key
-from protocol.messages import MODE_UNKNOWN, AckResult, CommandCode, Health
-from protocol.zconfig import ZenohSettings, loopback_settings, open_session
+from protocol.messages import AckResult, CommandCode, Health
+from protocol.readiness import mode_name
+from protocol.readiness import not_ready_reason as not_ready_reason_of
+from protocol.shared.cliargs import OneLineParser, positive, sysid
+from protocol.shared.zenoh_session import ZenohSettings, loopback_settings, open_session
 
 from .view import AgentView, SwarmView
 
@@ -42,12 +45,6 @@ DEFAULT_WAIT_S: Final[float] = 3.0
 SETTLE_S: Final[float] = 0.5  # listen at least this long: links to the agents come up one by one
 
 EXIT_OK, EXIT_NONE_HEARD, EXIT_USAGE, EXIT_NOT_READY, EXIT_NOT_ACKED = 0, 1, 2, 3, 4
-
-#: ArduPlane custom_mode numbers (docs/design.md, "The aircraft interface: ArduPlane GUIDED").
-MODES: Final[dict[int, str]] = {
-    0: "MANUAL", 1: "CIRCLE", 5: "FBWA", 10: "AUTO", 11: "RTL", 12: "LOITER", 13: "TAKEOFF", 15: "GUIDED",
-}  # fmt: skip
-GUIDED: Final[int] = 15
 
 
 @dataclass(frozen=True)
@@ -61,42 +58,19 @@ class GcsConfig:
 
 
 # ---------------------------------------------------------------------- readiness
-def mode_name(mode: int | None) -> str:
-    """ArduPlane mode name, the number if unknown, "?" if not reported."""
-    if mode is None or mode == MODE_UNKNOWN:
-        return "?"
-    return MODES.get(mode, str(mode))
-
-
 def not_ready_reason(agent: AgentView | None) -> str | None:
     """Why ``agent`` is not ready for ``go`` (None: ready).
 
-    Ready means phase 1 with READY set -- and, to be safe, nothing that contradicts it: no HOLD
-    flag, and if a status was heard, GUIDED with live telemetry.
+    The rule is protocol/readiness.py's; here only what was heard, and how long ago.
     """
     if agent is None or agent.state is None:
         return "no state heard"
     if not agent.fresh:  # a token alone proves nothing: its last word may be long out of date
         return f"no state heard for {agent.heard_s or 0:.1f} s"
     st, status = agent.state, agent.status
-    flags = condition_bits(st.flags)
-    if st.phase == 0:
-        return "phase 0: taking off"
-    if st.phase >= 2:
-        return f"phase {st.phase}: already past the waiting phase"
-    mode = None if status is None else status.mode
-    if Flag.HOLD in flags or (mode is not None and mode != MODE_UNKNOWN and mode != GUIDED):
-        holding = ", daemon holding" if Flag.HOLD in flags else ""
-        return f"not in GUIDED (mode {mode_name(mode)}{holding})"
-    if status is not None and not Health(status.health) & Health.TELEMETRY:
-        return "telemetry lost"
-    if Flag.ON_CIRCLE not in flags:
-        return "not on the circle"
-    if Flag.PATTERN not in flags:
-        return "not in the splay pattern yet"
-    if Flag.READY not in flags:
-        return "settling (criteria must hold for the dwell time)"
-    return None
+    if status is None:
+        return not_ready_reason_of(st.phase, st.flags)
+    return not_ready_reason_of(st.phase, st.flags, status.mode, status.health)
 
 
 def readiness(view: SwarmView, sysids: Sequence[int]) -> dict[int, str | None]:
@@ -261,7 +235,7 @@ def _send(conf: GcsConfig, session: Any, view: SwarmView, code: CommandCode, tar
           timeout: float) -> CommandResult:  # fmt: skip
     with Commander(session, conf.swarm, conf.key, sender=conf.operator_id, clock=view.clock.now) as commander:
         # The view has followed the states from the start: no need for the commander to learn epochs.
-        epoch = max(view.max_epoch(), commander.current_epoch()) + 1
+        epoch = fresh_epoch(view.max_epoch(), commander.current_epoch())
         return commander.send(code, targets, timeout=timeout, epoch=epoch)
 
 
@@ -315,14 +289,8 @@ def cmd_abort(conf: GcsConfig, args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """Delegate to :mod:`gcs.report` (imported only now: it pulls in matplotlib)."""
-    try:
-        report = importlib.import_module("gcs.report")
-    except ModuleNotFoundError as e:
-        if e.name not in ("gcs.report",):
-            raise
-        print("vl-gcs report: error: gcs.report is not installed in this version", file=sys.stderr)
-        return EXIT_USAGE
+    """Delegate to :mod:`gcs.report`, imported only now: the other commands need none of it."""
+    report = importlib.import_module("gcs.report")
     parser = OneLineParser(prog="vl-gcs report", description="write the plots and summary of a run")
     report.add_arguments(parser)
     return int(report.main(parser.parse_args(args.report_argv)))

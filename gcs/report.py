@@ -7,7 +7,8 @@ logs, so rows may come unsorted, with gaps, or with empty fields: all of that is
 file that cannot be read as the format says raises :class:`ReportError`, which the CLI turns
 into one line on stderr and exit status 2.
 
-Only stdlib, numpy, pymap3d and matplotlib here: nothing imports ``onboard`` or ``sitl``.
+Only stdlib, numpy, pymap3d, matplotlib and the run directory's schema (protocol/report_schema.py)
+here: nothing imports ``onboard`` or ``sitl``.
 """
 
 from __future__ import annotations
@@ -24,26 +25,25 @@ from typing import Any
 import numpy as np
 import pymap3d
 
+from protocol.errors import VlswarmError
+from protocol.report_schema import REPORT_JSON, TICKS_CSV, TRUTH_COLUMNS, TRUTH_CSV
+
 HELP = "write the flight report (Fig. 6-8 plots and a summary) of a run directory"
 
-REPORT_JSON = "report.json"
-TRUTH_CSV = "truth.csv"
-TICKS_CSV = "ticks.csv"
 SUMMARY_TXT = "summary.txt"
 TRAJECTORIES_PNG = "trajectories.png"
 DISTANCE_PNG = "distance_to_vl.png"
 POTENTIAL_PNG = "potential.png"
 OUTPUTS = (TRAJECTORIES_PNG, DISTANCE_PNG, POTENTIAL_PNG, SUMMARY_TXT)
 
-TRUTH_COLUMNS = ("t", "sysid", "lat", "lon", "alt_m")
-# The columns the report reads; a producer may write more (sitl.report.TICK_COLUMNS has them all)
-# or in another order, so they are found by name.
+# The columns the report reads, found by name: a producer writes them all
+# (protocol.report_schema.TICK_COLUMNS), in any order.
 TICK_COLUMNS_USED = ("t", "sysid", "phase", "vl_x", "vl_y", "r0", "potential", "potential_min")
 
 PHASE_NAMES = {0: "take-off", 1: "wait", 2: "transition", 3: "formation", 4: "mission"}
 
 
-class ReportError(Exception):
+class ReportError(VlswarmError):
     """A run directory that cannot be reported on; the message names the file and the problem."""
 
 
@@ -237,6 +237,12 @@ def _stats_line(st: Any) -> str:
     return f"median {_m(st.get('median'))}, p95 {_m(st.get('p95'))}, max {_m(st.get('max'))}"
 
 
+def _section(rep: dict[str, Any], key: str) -> dict[str, Any]:
+    """A section of report.json that should be an object; empty if it is missing or is not."""
+    v = rep.get(key)
+    return v if isinstance(v, dict) else {}
+
+
 def summary_text(data: RunData) -> str:
     """A short human summary of report.json."""
     rep, geo = data.report, data.geometry
@@ -255,7 +261,7 @@ def summary_text(data: RunData) -> str:
     for s, hist in sorted(data.agent_phases.items()):
         lines.append(f"  sysid {s}: " + ", ".join(f"{p}@{t:.1f}" for p, t in hist))
 
-    f = rep.get("formation") if isinstance(rep.get("formation"), dict) else {}
+    f = _section(rep, "formation")
     lines.append(f"phase-4 pair error |d_ij - d0|: {_stats_line(f.get('pair_error_m'))}")
     lines.append(f"phase-4 radius error |r - r0|: {_stats_line(f.get('radius_error_m'))}")
 
@@ -268,14 +274,14 @@ def summary_text(data: RunData) -> str:
         verdict = "PASS" if sep >= safety else "FAIL"
         lines.append(f"min separation {sep:.1f} m vs safety {safety:.1f} m: {verdict}")
 
-    pot = rep.get("potential") if isinstance(rep.get("potential"), dict) else {}
+    pot = _section(rep, "potential")
     parts = []
-    for p, v in sorted(pot.items()):
+    for ph, v in sorted(pot.items()):
         if isinstance(v, dict) and all(isinstance(v.get(k), int | float) for k in ("final", "minimum")):
-            parts.append(f"phase {p} {v['final']:.4f} vs U* {v['minimum']:.4f} (gap {v['final'] - v['minimum']:.4f})")
+            parts.append(f"phase {ph} {v['final']:.4f} vs U* {v['minimum']:.4f} (gap {v['final'] - v['minimum']:.4f})")
     lines.append("potential final vs minimum: " + ("; ".join(parts) if parts else "n/a"))
 
-    rej = rep.get("rejected") if isinstance(rep.get("rejected"), dict) else {}
+    rej = _section(rep, "rejected")
     counts = {k: v for k, v in rej.items() if isinstance(v, int)}
     lines.append(f"rejected messages: {sum(counts.values())}"
                  + (" (" + ", ".join(f"{k} {v}" for k, v in counts.items()) + ")" if counts else ""))

@@ -16,10 +16,10 @@ from typing import Any
 
 import pymap3d
 
-from protocol.errors import KeyspaceError
+from protocol.errors import KeyspaceError, VlswarmError
 from protocol.keyspace import SWARM_RULE, check_swarm
 
-G = 9.80665
+G = 9.80665  # m/s², standard gravity; the stub aircraft (sitl/model.py) flies with this one too
 log = logging.getLogger("vlswarm.mission")
 
 # Bounds of a mission that makes physical sense for a small fixed-wing team; a value outside
@@ -38,7 +38,7 @@ REMOVED_KEYS = {
 }
 
 
-class MissionError(ValueError):
+class MissionError(VlswarmError, ValueError):
     """A mission file that cannot be flown; the message names the key and the value."""
 
 
@@ -87,7 +87,7 @@ class Envelope:
     """What the airframe can do; every command stays inside it.
 
     ``max_climb``/``max_sink`` (m/s, ArduPlane's TECS_CLMB_MAX/TECS_SINK_MAX) are not commanded
-    (each aircraft holds one layer); onboard/telemetry.py uses them to refuse vertical speeds
+    (each aircraft holds one layer); onboard/adapters/telemetry.py uses them to refuse vertical speeds
     and altitude jumps the airframe cannot produce.
     """
 
@@ -202,7 +202,7 @@ class Safety:
     radius: float = 15.0  # active only inside this horizontal distance
     # 60 pushed 0.06 m/s² at 8 m: two fixed wings on a collision course met within 1 m. 3000
     # gives 2.7 m/s² there (40 % of the bank limit's turn) and kept >= 9.4 m in the crossings
-    # of tests/sim/test_sim_safety.py.
+    # of tests/sitl/test_sim_safety.py.
     gain: float = 3000.0
     min_separation: float = 8.0  # the safety distance a flight is judged against
     vertical_margin: float = 10.0  # m: pairs closer than this in altitude are judged horizontally
@@ -255,7 +255,7 @@ class AutopilotLink:
 
 @dataclass(frozen=True, slots=True)
 class WindSettings:
-    """How the core handles the wind (onboard/wind.py).
+    """How the core handles the wind (onboard/law/wind.py).
 
     The laws are in the ground frame; in a wind W the airspeed a ground speed V needs ranges
     over [V - W, V + W] with the course. With ``adapt_speed`` the nominal ground speed of
@@ -473,9 +473,9 @@ def _build(doc: dict[str, Any]) -> Mission:
         if isinstance(v, float) and v > MAX_GAIN:
             raise MissionError(f"gains.{g.name} = {v}: above {MAX_GAIN:g}, not a gain this controller "
                                "can fly (a unit or exponent typo?)")
-    for g in ("K_r", "K_rdot", "K_theta", "K_pattern", "vl_max_accel"):
-        if getattr(gains, g) <= 0:
-            raise MissionError(f"gains.{g} = {getattr(gains, g)}: must be positive (Theorem 2.2)")
+    for name in ("K_r", "K_rdot", "K_theta", "K_pattern", "vl_max_accel"):
+        if getattr(gains, name) <= 0:
+            raise MissionError(f"gains.{name} = {getattr(gains, name)}: must be positive (Theorem 2.2)")
     safety = _dataclass(Safety, doc.get("safety", {}), "safety")
     _positive(safety, "safety", ("radius", "gain", "min_separation", "vertical_margin"))
     if safety.horizon_s < 0:

@@ -1,11 +1,11 @@
 """vlswarm wire protocol: signed compact messages, the Zenoh key space, swarm keys.
 
 Depends on nothing else of vlswarm. The codec (:mod:`protocol.messages`,
-:mod:`protocol.freshness`) is pure; only :mod:`protocol.zconfig` and
+:mod:`protocol.freshness`) is pure; only :mod:`protocol.shared.zenoh_session` and
 :mod:`protocol.commander` touch Zenoh, and import it lazily.
 """
 
-from .errors import REASONS, CodecError, KeyspaceError, LinkError, ProtocolError, SwarmKeyError
+from .errors import REASONS, CodecError, KeyspaceError, LinkError, ProtocolError, SwarmKeyError, VlswarmError
 from .freshness import Freshness, FreshnessConfig, Receiver
 from .messages import (
     STATE_SIZE,
@@ -53,6 +53,7 @@ __all__ = [
     "Signer",
     "Status",
     "SwarmKeyError",
+    "VlswarmError",
     "decode",
     "encode",
 ]
