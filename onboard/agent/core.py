@@ -122,7 +122,7 @@ class AgentCore:
             p=None if d.cache is None else d.cache.order,
         )[0]
         if s.M > 1 and len(s.members) > 1:
-            pol = d.polar if d.polar is not None else co.polar(d.team_pos - d.vl.pos, d.team_vel - d.vl.vel)
+            pol = d.cache.polar if d.cache is not None else co.polar(d.team_pos - d.vl.pos, d.team_vel - d.vl.vel)
             acc = acc + co.tie_break_acceleration(float(pol[0][k]), pol[1], k, float(np.max(np.abs(K))),
                                                   m.gains.K_theta)
         if s.omega0 != 0.0:
