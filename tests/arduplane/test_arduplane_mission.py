@@ -21,8 +21,7 @@ from sitl.arduplane import ENV_BINARY
 
 ROOT = Path(__file__).resolve().parents[2]
 BINARY = os.environ.get(ENV_BINARY)
-# 1x by default: at 3x on 2 cores the instances, the daemons and Zenoh saturate the machine, and
-# the team sometimes stays in Phase 3 (README, Figures); VLSWARM_ARDUPLANE_SPEEDUPS=1,3 runs both.
+# 1x by default (about 8 minutes); VLSWARM_ARDUPLANE_SPEEDUPS=1,3 runs 3x too (measured: p95 2.34 m).
 SPEEDUPS = [float(x) for x in os.environ.get("VLSWARM_ARDUPLANE_SPEEDUPS", "1").split(",") if x.strip()]
 
 pytestmark = [
@@ -32,7 +31,7 @@ pytestmark = [
 
 
 def _fly(out: Path, speedup: float) -> tuple[int, str, dict | None]:
-    # 800 s simulated: the completed runs took 509-555 s; past that the team is stuck in Phase 3.
+    # 800 s simulated: the completed runs took 451-509 s; past that the team is stuck in Phase 3.
     r = subprocess.run(
         [sys.executable, "-m", "sitl.cli", "demo", "--arduplane", str(BINARY), "--speedup", f"{speedup:g}",
          "--out", str(out), "--timeout", "800"],
@@ -59,13 +58,13 @@ def test_paper_mission_on_arduplane(tmp_path: Path, speedup: float) -> None:
         assert d["ticks"] > 0
         assert sum(d["command_nacks"].values()) <= 30, d["command_nacks"]
     if not rep["completed"] and "4" not in tr:
-        # Open (README, Figures): on ArduPlane the formation circling X_c does not always settle
-        # (ArduPlane's velocity wobbles with every roll; at r0 = 17 m the roll commands are three
-        # times as jittery as on the stub): 5 runs in 10 stayed in Phase 3.
-        pytest.xfail(f"the team stayed in Phase 3 (entered at {tr['3']:.0f} s): the open Phase-3 limit")
+        # Before the velocity filter (docs/design.md: ArduPlane's sideslip in rolls rang with the
+        # laws' velocity feedback) 5 runs in 10 stayed in Phase 3; since, none in 7. Should it come
+        # back, the tier says so by name rather than as a bare timeout.
+        pytest.xfail(f"the team stayed in Phase 3 (entered at {tr['3']:.0f} s): the Phase-3 stall is back")
     assert rc == 0 and rep["completed"], out
     assert tr["3"] < tr["4"]
     f = rep["formation"]["pair_error_m"]
-    # The issue's target is 3 m; measured 2.08-3.37 m (README, Figures), so CI holds the mission to
-    # 4 m, a regression guard that does not fail on a good run.
-    assert f["p95"] <= 4.0, f
+    # The target: 3 m, from ArduPlane's own positions 30 s into Phase 4 (measured 1.8-2.3 m at 1x,
+    # 2.34 m at 3x; README, Figures).
+    assert f["p95"] <= 3.0, f
