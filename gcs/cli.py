@@ -34,6 +34,7 @@ from protocol.keys import resolve_key
 from protocol.messages import MODE_UNKNOWN, AckResult, CommandCode, Health
 from protocol.zconfig import ZenohSettings, loopback_settings, open_session
 
+from .teamview import team_cells, team_warnings
 from .view import AgentView, SwarmView
 
 DEFAULT_SWARM: Final[str] = "paper"  # examples/paper.toml [team] name
@@ -130,11 +131,15 @@ def render(view: SwarmView) -> Any:
 
     table = Table(title=f"swarm {view.swarm}", title_justify="left")
     for col in ("sysid", "phase", "mode", "armed", "airspeed m/s", "alt m", "slot m", "age s", "clock s",
-                "peer clock s", "ready", "flags", "rejected"):  # fmt: skip
+                "peer clock s", "ready", "flags", "rejected", "team", "hears"):  # fmt: skip
         table.add_column(col, justify="right" if col not in ("mode", "ready", "flags", "rejected") else "left")
     warn = view.config.clocks.warn_offset_ms * 1e-3
     ref = view.clock_reference
-    for k, a in view.agents().items():
+    agents = view.agents()
+    # The team each agent flies and whom it hears (gcs/teamview.py), from those heard lately.
+    fresh = {k: a.state for k, a in agents.items() if a.state is not None and a.fresh}
+    cells = team_cells(fresh)
+    for k, a in agents.items():
         st, status = a.state, a.status
         age = view.link_age(k)
         age_text = "-" if age is None else f"{age:.1f}"
@@ -161,9 +166,12 @@ def render(view: SwarmView) -> Any:
             ready,
             "-" if st is None else _flags_text(st.flags, st.phase),
             _counts_text(agent_counts) if status else "?",
+            *cells.get(k, ("-", "-")),
         )
     own = view.rejected()
     line = Text(f"GCS rejected: {_counts_text({r: own[r] for r in REASONS})}")
+    for warning in team_warnings(fresh):
+        line.append("\n" + warning, style="yellow")
     refused = view.clock_refused()
     if refused:
         limit = view.config.clocks.max_offset_ms * 1e-3

@@ -38,6 +38,13 @@ def _mark_transitions(ax: Axes, transitions: dict[int, float], label_y: float | 
             ax.text(t, label_y, f" {p}", color="0.35", fontsize=8, va="top", transform=ax.get_xaxis_transform())
 
 
+def _mark_link_faults(ax: Axes, data: RunData) -> None:
+    """Shade every partition, cut and outage of the run (report.json ``link_faults``)."""
+    for i, w in enumerate(data.report.get("link_faults") or []):
+        ax.axvspan(float(w["start"]), float(w["end"]), color="C3", alpha=0.12, lw=0, gid=f"link-fault-{i}",
+                   label=f"{w['kind']} {w['spec']}")
+
+
 def _empty_note(ax: Axes, what: str) -> None:
     ax.text(0.5, 0.5, f"no {what}", ha="center", va="center", color="0.5", transform=ax.transAxes)
 
@@ -169,6 +176,7 @@ def distance_figure(data: RunData) -> Figure:
         if not len(t) and not ok.any():
             _empty_note(ax, "data")
         _mark_transitions(ax, data.transitions, label_y=1.0)
+        _mark_link_faults(ax, data)
         ax.set_ylabel(f"UAV {s}\ndistance (m)")
         ax.grid(True, lw=0.3)
         if ax.get_legend_handles_labels()[0]:
@@ -210,6 +218,7 @@ def potential_figure(data: RunData) -> Figure:
     else:
         _empty_note(ax, "ticks")
     _mark_transitions(ax, data.transitions, label_y=1.0)
+    _mark_link_faults(ax, data)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("$U^{M,N}$")
     ax.set_title("(M,N)-potential (cf. paper Fig. 8)")

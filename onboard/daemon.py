@@ -362,7 +362,8 @@ class Daemon:
         assert p is not None
         if own.position_valid:
             self.peers.publish_state(lat=p.lat, lon=p.lon, alt=p.alt, vn=p.vn, ve=p.ve, vd=p.vd, phase=int(d.phase),
-                                     epoch=d.epoch, command=self._command_code(d), flags=int(d.flags), time_s=now)
+                                     epoch=d.epoch, command=self._command_code(d), flags=int(d.flags), time_s=now,
+                                     team=d.team_mask or 0, heard=d.heard_mask or 0)
         if not self._phases or self._phases[-1][0] != d.phase:
             self._phases.append([int(d.phase), round(now, 2)])
         for e in d.events:
@@ -412,7 +413,7 @@ class Daemon:
             s = e.state
             vn, ve, vd = s.vel_ned
             out.append(PeerState(sysid, Kinematics(o.to_enu(s.lat, s.lon, s.alt), (ve, vn, -vd)), s.phase,
-                                 s.epoch, s.flags, max(e.age, 0.0)))
+                                 s.epoch, s.flags, max(e.age, 0.0), s.team, s.heard))
         return out
 
     def _take_command(self) -> OperatorCommand | None:

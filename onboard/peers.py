@@ -298,6 +298,8 @@ class PeerLink:
         command: int | None = None,
         flags: int = 0,
         time_s: float | None = None,
+        team: int = 0,
+        heard: int = 0,
     ) -> AgentState:
         """Sign and publish our state (degrees, metres AMSL, m/s NED); return what was sent.
 
@@ -322,7 +324,7 @@ class PeerLink:
             phase=phase,
             epoch=ep.epoch if epoch is None else epoch,
             command=ep.command if command is None else command,
-            flags=flags,
+            flags=flags, team=team, heard=heard,
         )  # fmt: skip
         self._put(self._pub_state, st.encode(self._signer))
         return st

@@ -17,7 +17,7 @@ What we add to the paper, which assumed ideal all-to-all links:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from itertools import chain
 
@@ -25,6 +25,7 @@ import numpy as np
 
 from onboard import coordination as co
 from onboard import guidance
+from onboard.membership import Membership, Rules, TeamView
 from onboard.mission import Mission
 from protocol.flags import WP_SHIFT, Flag
 
@@ -73,6 +74,8 @@ class PeerState:
     epoch: int
     flags: int
     age: float  # s since the peer produced it
+    team: int | None = None  # the sender's agreed team, a mask over team.sysids (onboard/membership.py)
+    heard: int | None = None  # the peers the sender hears, same mask
 
 
 def extrapolated(p: PeerState) -> tuple[float, float, float]:
@@ -96,6 +99,8 @@ class PeerColumns:
     age: np.ndarray  # (K,) s
     pos: np.ndarray  # (K, 3) extrapolated() positions
     vel: np.ndarray  # (K, 3)
+    team: np.ndarray | None = None  # (K,) masks, -1 where not published
+    heard: np.ndarray | None = None  # (K,) masks, 0 where not published
 
     @staticmethod
     def of(peers: list[PeerState]) -> PeerColumns:
@@ -105,7 +110,9 @@ class PeerColumns:
         P = np.fromiter(chain.from_iterable([p.kin.pos for p in peers]), float, 3 * n).reshape(n, 3)
         W = np.fromiter(chain.from_iterable([p.kin.vel for p in peers]), float, 3 * n).reshape(n, 3)
         age = np.fromiter([p.age for p in peers], float, n)
-        return PeerColumns(ints[0], ints[1], ints[2], ints[3], age, P + W * age[:, None], W)
+        team = np.fromiter([-1 if p.team is None else p.team for p in peers], np.int64, n)
+        heard = np.fromiter([p.heard or 0 for p in peers], np.int64, n)
+        return PeerColumns(ints[0], ints[1], ints[2], ints[3], age, P + W * age[:, None], W, team, heard)
 
 
 class PeerTable(list):
@@ -178,6 +185,8 @@ class Decision:
     order: np.ndarray | None = None
     peer_pos: np.ndarray | None = None  # (K, 3) every live peer's position, extrapolated
     peer_vel: np.ndarray | None = None  # (K, 3) their velocities, in the same order
+    team_mask: int | None = None  # the agreed team (onboard/membership.py), published in the state
+    heard_mask: int | None = None  # the peers heard, published in the state
 
 
 @dataclass(frozen=True, slots=True)
@@ -248,6 +257,9 @@ class PhaseManager:
     ground_speed: float | None = None
     _last_setting: tuple[tuple[int, float | None, int], Setting] | None = field(default=None, repr=False)
     _alone: bool = field(default=False, repr=False)
+    rules: Rules = field(default_factory=Rules)
+    _membership: Membership | None = field(default=None, repr=False)
+    _team: TeamView | None = field(default=None, repr=False)
 
     def _V0(self) -> float:
         return self.mission.V0 if self.ground_speed is None else self.ground_speed
@@ -306,9 +318,14 @@ class PhaseManager:
 
         wait = int(Phase.WAIT)
         peer_pos = peer_vel = None
+        self._team = None
         if self.phase >= wait:
             peer_pos, peer_vel = c.pos[live], c.vel[live]
             sel = phase >= wait
+            if self.rules.enabled:
+                self._team = tv = self._agreed(now, own, c, live, phase, epoch)
+                events.extend(tv.events)
+                sel = tv.real
             if sel.all():
                 members = _Members(c.sysid[live], phase, epoch, peer_pos, peer_vel)
             else:
@@ -324,6 +341,8 @@ class PhaseManager:
             flags = (flags & (_READY | _SYNCED | _FORMED)) | self._criteria(
                 now, v, members, events
             )
+        if self._team is not None:
+            self._observe(now, v)
         if self.phase >= Phase.WAIT and not members.sysid.size:
             flags |= _ALONE
         alone = self.phase >= Phase.TRANSITION and v.setting.N == 1
@@ -339,14 +358,19 @@ class PhaseManager:
             setting=v.setting, vl=v.vl, team_pos=v.X, team_vel=v.V, potential=v.U,
             potential_min=v.U_star, events=tuple(events), polar=v.polar, order=v.p,
             peer_pos=peer_pos, peer_vel=peer_vel,
+            team_mask=None if self._team is None else self._team.team_mask,
+            heard_mask=None if self._team is None else self._team.heard_mask,
         )
 
     def _view(self, own: Kinematics, members: _Members) -> _View:
         """The team in sysid order: this agent and ``members``, where they are now, how fast."""
-        n = members.sysid.size + 1
+        ghosts = self._team.ghosts if self._team is not None else ()
+        n_heard = members.sysid.size + 1
+        n = n_heard + len(ghosts)
         ids = np.empty(n, dtype=np.int64)
         ids[0] = self.sysid
-        ids[1:] = members.sysid
+        ids[1:n_heard] = members.sysid
+        ids[n_heard:] = ghosts
         order = np.argsort(ids, kind="stable")
         ranked = ids[order].tolist()
         setting = self._setting_of(ranked)
@@ -354,8 +378,13 @@ class PhaseManager:
         V = np.empty((n, 2))
         X[0] = own.pos[:2]
         V[0] = own.vel[:2]
-        X[1:] = members.pos[:, :2]
-        V[1:] = members.vel[:, :2]
+        X[1:n_heard] = members.pos[:, :2]
+        V[1:n_heard] = members.vel[:, :2]
+        if ghosts:
+            assert self._membership is not None
+            beacon = setting.center or self.mission.waiting.center.as_tuple()
+            X[n_heard:], V[n_heard:] = self._membership.ghost_rows(
+                self._now, ghosts, setting.vl == "centroid", X[:n_heard], V[:n_heard], beacon, setting.omega0)
         if n > 1:
             if len(set(ranked)) < n:  # a sysid twice: each of its rows holds its last state
                 last = {s: i for i, s in enumerate(ids.tolist())}
@@ -371,7 +400,7 @@ class PhaseManager:
 
     def _setting_of(self, members: list[int]) -> Setting:
         """setting(members), the last one again while neither the team nor Table I changed."""
-        key = (self.phase, self.ground_speed, self.wp_index)
+        key = (self.phase, self.ground_speed, self.wp_index, self._team is not None and self._team.outsider)
         last = self._last_setting
         if last is not None and last[0] == key and last[1].members == tuple(members):
             return last[1]
@@ -401,6 +430,9 @@ class PhaseManager:
                 flags |= _PATTERN
 
         def behind() -> bool:
+            # Without a majority of its team heard, a side waits (onboard/membership.py).
+            if self._team is not None and not self._team.quorate:
+                return True
             return bool(np.any((members.phase < self.phase) & (members.epoch == self.epoch)))
 
         if self.phase == Phase.WAIT:
@@ -455,6 +487,10 @@ class PhaseManager:
         if self.phase >= Phase.FORMATION and m.formation.theta_d is not None and N > 1:
             constraint = (members[0], m.formation.theta_d)
         splay = not m.transitions.synchronise and self.phase == Phase.TRANSITION
+        if self._team is not None and self._team.outsider and self.phase >= Phase.TRANSITION:
+            # A joiner no team takes in holds on the waiting circle in its own layer.
+            return Setting(self.phase, tuple(members), 1, m.waiting.R0, self._omega0(),
+                           "beacon", "none", None, True)
         if N == 1 and self.phase >= Phase.TRANSITION:
             # A team of one is the centroid of itself (r = r0 = 0): the law reduces to the VL's
             # guidance u_d, which it flies on the route's legs. The VL's circling guidance is
@@ -509,6 +545,28 @@ class PhaseManager:
                     g.K_vl_v, min(g.vl_max_accel, self._V0() * abs(self._omega0())),
                 )
         return guidance.VirtualLeader(pos, vel, u_d)
+
+    _now: float = field(default=0.0, repr=False)
+
+    def _agreed(self, now: float, own: Kinematics, c: PeerColumns, live: np.ndarray, phase: np.ndarray,
+                epoch: np.ndarray) -> TeamView:
+        if self._membership is None:
+            self._membership = Membership(self.sysid, self.mission.team.sysids, self.rules)
+        self._now = now
+        team = c.team[live] if c.team is not None else np.full(live.size, -1, np.int64)
+        heard = c.heard[live] if c.heard is not None else np.zeros(live.size, np.int64)
+        tv = self._membership.update(now, self.phase, self.epoch, c.sysid[live], phase, epoch, team, heard,
+                                     np.asarray(own.pos), c.pos[live])
+        if not tv.quorate and self.mission.safety.lone == "hold":
+            # "hold" is the cautious setting: a side without its majority flies only what it
+            # hears (alone, it holds where it is) rather than on with its ghosts.
+            tv = replace(tv, ghosts=())
+        return tv
+
+    def _observe(self, now: float, v: _View) -> None:
+        assert self._membership is not None and self._team is not None
+        heard = self._team.team - set(self._team.ghosts)
+        self._membership.observe(now, v.setting.members, v.X, v.V, v.vl.pos, v.vl.vel, v.setting.vl == "beacon", heard)
 
     def _new_epoch(self, epoch: int, kind: CommandKind, events: list[str], by: str) -> None:
         self.epoch = epoch

@@ -14,7 +14,7 @@ import numpy as np
 TICK_COLUMNS: tuple[str, ...] = (
     "t", "sysid", "phase", "epoch", "flags", "x", "y", "z", "vx", "vy", "vl_x", "vl_y", "r", "r0",
     "potential", "potential_min", "acc_x", "acc_y", "cmd_airspeed", "cmd_course", "cmd_alt", "N", "M",
-    "airspeed", "roll", "cmd_roll", "turn_eff",
+    "airspeed", "roll", "cmd_roll", "turn_eff", "team", "heard",
 )
 
 
@@ -32,4 +32,5 @@ def tick_row(now: float, sysid: int, own: Any, tick: Any) -> tuple:
         d.setting.N, d.setting.M,
         own.airspeed, math.degrees(own.roll) if own.roll is not None else math.nan,
         math.degrees(c.roll) if c else math.nan, tick.turn_eff,
+        -1 if d.team_mask is None else d.team_mask, -1 if d.heard_mask is None else d.heard_mask,
     )

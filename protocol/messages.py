@@ -11,9 +11,9 @@ Layouts (``struct`` format, little-endian, no padding):
 =============== ======================================================= ===== =========
 message         fields                                                  body  with tag
 =============== ======================================================= ===== =========
-AgentState      ver type sysid phase | seq:u32 time_ms:u64 |             39    55 (<=64)
+AgentState      ver type sysid phase | seq:u32 time_ms:u64 |             47    63 (<=64)
                 lat:i32 lon:i32 alt_mm:i32 | vn ve vd:i16 cm/s |
-                epoch:u16 command:u8 flags:u16
+                epoch:u16 command:u8 flags:u16 | team:u32 heard:u32
 OperatorCommand ver type sender code target | epoch:u16 seq:u32          23    39
                 time_ms:u64 param:i32
 Ack             ver type sysid code result phase cmd_sender |            27    43
@@ -35,7 +35,9 @@ an agent); with the per-sender ``seq`` it feeds the replay and staleness checks 
 ``epoch`` counts operator commands: the operator gives each new command a fresh, larger
 epoch; every agent carries in its state the highest epoch it has adopted and the ``command``
 code that set it, so an agent that missed the command can follow its peers. ``flags`` is
-opaque here: the phase manager defines its bits.
+opaque here: the phase manager defines its bits. ``team`` and ``heard`` (version 2) are the
+sender's agreed team and the peers it hears, bit i for the mission's ``team.sysids[i]``
+(onboard/membership.py); version-1 payloads are refused as an unsupported version.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from typing import Final
 from .errors import CodecError
 from .signing import TAG_SIZE, KeyLike, as_signer
 
-VERSION: Final[int] = 1
+VERSION: Final[int] = 2  # 2: the state carries the team and heard masks
 MAX_PHASE: Final[int] = 4
 TEXT_SIZE: Final[int] = 32
 
@@ -93,7 +95,7 @@ class EventCode(IntEnum):
     MISSION_COMPLETE = 6
 
 
-_STATE = struct.Struct("<BBBBIQiiihhhHBH")
+_STATE = struct.Struct("<BBBBIQiiihhhHBHII")
 _COMMAND = struct.Struct("<BBBBBHIQi")
 _ACK = struct.Struct("<BBBBBBBHHIIQ")
 _EVENT = struct.Struct(f"<BBBBBHIQi{TEXT_SIZE}s")
@@ -179,6 +181,8 @@ class AgentState:
     epoch: int = 0
     command: int = CommandCode.NONE
     flags: int = 0
+    team: int = 0
+    heard: int = 0
 
     @property
     def sender(self) -> int:
@@ -227,6 +231,8 @@ class AgentState:
         epoch: int = 0,
         command: int = CommandCode.NONE,
         flags: int = 0,
+        team: int = 0,
+        heard: int = 0,
     ) -> AgentState:
         """Build from degrees, metres, m/s and UNIX seconds (rounded; speeds clamped to int16).
 
@@ -252,6 +258,8 @@ class AgentState:
             epoch=epoch,
             command=command,
             flags=flags,
+            team=team,
+            heard=heard,
         )
 
     def encode(self, key: KeyLike) -> bytes:
@@ -263,7 +271,7 @@ class AgentState:
             _STATE, "AgentState", key,
             VERSION, MsgType.STATE, self.sysid, self.phase, self.seq, self.time_ms,
             self.lat_e7, self.lon_e7, self.alt_mm, self.vn_cms, self.ve_cms, self.vd_cms,
-            self.epoch, int(self.command), self.flags,
+            self.epoch, int(self.command), self.flags, self.team, self.heard,
         )  # fmt: skip
 
 
@@ -513,14 +521,14 @@ def decode(data: bytes, key: KeyLike) -> Message:
 
     if mtype == MsgType.STATE:
         (_, _, sysid, phase, seq, time_ms, lat, lon, alt, vn, ve, vd, epoch, command,
-         flags) = _STATE.unpack(body)  # fmt: skip
+         flags, team, heard) = _STATE.unpack(body)  # fmt: skip
         _check(sysid != 0, "sysid 0")
         _check(phase <= MAX_PHASE, f"phase {phase}")
         _check(command in CommandCode._value2member_map_, f"command {command}")
         _check(-900_000_000 <= lat <= 900_000_000, f"latitude {lat}")
         _check(-1_800_000_000 <= lon <= 1_800_000_000, f"longitude {lon}")
         return AgentState(sysid, seq, time_ms, lat, lon, alt, vn, ve, vd, phase, epoch,
-                          CommandCode(command), flags)  # fmt: skip
+                          CommandCode(command), flags, team, heard)  # fmt: skip
     if mtype == MsgType.COMMAND:
         _, _, sender, code, target, epoch, seq, time_ms, param = _COMMAND.unpack(body)
         _check(sender != 0, "sender 0")

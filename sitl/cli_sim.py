@@ -9,6 +9,7 @@ import time
 from onboard.mission import MissionError, load
 from sitl.cli_vehicles import _count, _nonneg, _wind, _wrap
 from sitl.faults import parse_at
+from sitl.links import LinkPlan, parse_cut, parse_outage, parse_partition, plan_sysids
 from sitl.sim import SimConfig, Simulation, team_mission
 
 HELP = "fly a mission file in lockstep (vehicles + the daemon's core + an in-memory peer bus)"
@@ -34,6 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kill", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T")
     p.add_argument("--join", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T",
                    help="the vehicle boots at T instead of 0")
+    p.add_argument("--partition", type=_wrap(parse_partition), action="append", default=[],
+                   metavar="A,B|C@T1-T2", help="the groups do not hear each other from T1 to T2")
+    p.add_argument("--cut", type=_wrap(parse_cut), action="append", default=[], metavar="SRC>DST@T1-T2",
+                   help="SRC's messages do not reach DST from T1 to T2")
+    p.add_argument("--outage", type=_wrap(parse_outage), action="append", default=[], metavar="T1-T2",
+                   help="no agent hears any other from T1 to T2")
     p.add_argument("--no-auto-go", action="store_true", help="do not give the operator's go")
     p.add_argument("--airframe", choices=("arduplane", "ideal"), default="arduplane",
                    help="the stub fitted to ArduPlane SITL (default) or the ideal coordinated airframe")
@@ -55,10 +62,15 @@ def main(args: argparse.Namespace) -> int:
                 print(f"vl-sitl sim: {flag} {sysid}@..: sysid {sysid} is not in the team {list(sysids)}",
                       file=sys.stderr)
                 return 2
+    links = LinkPlan(tuple(args.partition), tuple(args.cut), tuple(args.outage))
+    bad = sorted(plan_sysids(links) - set(sysids))
+    if bad:
+        print(f"vl-sitl sim: link faults name sysid {bad[0]}, not in the team {list(sysids)}", file=sys.stderr)
+        return 2
     cfg = SimConfig(
         n=n, seed=args.seed, latency_ms=args.latency, jitter_ms=args.jitter, loss=args.loss,
         gps_noise=args.gps_noise, wind=args.wind, kills=tuple(args.kill), joins=tuple(args.join),
-        auto_go=not args.no_auto_go, max_time=args.max_time, airframe=args.airframe,
+        auto_go=not args.no_auto_go, max_time=args.max_time, airframe=args.airframe, links=links,
     )
     t0 = time.perf_counter()
     sim = Simulation(mission, cfg)

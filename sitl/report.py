@@ -66,6 +66,11 @@ class FlightRecord:
     held: bool = False  # ended with every live agent alone and holding (safety.lone = "hold")
     sim_s: float = 0.0
     wall_s: float = 0.0
+    link_faults: list[dict[str, Any]] = field(default_factory=list)  # sitl.links.LinkPlan.windows()
+    # per truth row, who flies in the team: a joiner holding outside it is no part of its formation
+    team_rows: list[np.ndarray] = field(default_factory=list)
+    _holding: dict[int, bool] = field(default_factory=dict)
+    tick_holding: list[bool] = field(default_factory=list)  # per tick row: holding outside any team
 
     def truth(self, now: float, agents: list) -> None:
         row = np.empty((len(agents), 4))
@@ -74,15 +79,18 @@ class FlightRecord:
             row[i] = (s.east, s.north, s.alt - self.mission.origin.alt, 1.0 if a.alive(now) else 0.0)
         self.t_truth.append(now)
         self.truth_rows.append(row)
+        self.team_rows.append(np.array([not self._holding.get(a.sysid, False) for a in agents]))
 
     def tick(self, now: float, sysid: int, own, tick) -> None:
         d = tick.decision
+        self._holding[sysid] = bool(d.setting.holding)
         hist = self.phases.setdefault(sysid, [])
         if not hist or hist[-1][0] != d.phase:
             hist.append([d.phase, round(now, 2)])
         for e in d.events:
             self.event(now, sysid, e)
         self.ticks.append(tick_row(now, sysid, own, tick))
+        self.tick_holding.append(bool(d.setting.holding and d.setting.N == 1))
 
     def event(self, now: float, sysid: int, text: str) -> None:
         self.events.append({"t": round(now, 2), "sysid": sysid, "text": text})
@@ -128,6 +136,8 @@ class FlightRecord:
         times, pairs, radii = [], [], []
         for i in np.nonzero(t >= t_from)[0]:
             alive = P[i, :, 3] > 0.5
+            if len(self.team_rows) == len(t):
+                alive &= self.team_rows[i]
             Q = P[i, alive, :2]
             if len(Q) < 2:
                 continue
@@ -184,6 +194,52 @@ class FlightRecord:
         e = self.mission.envelope
         return {"max_m": worst, "turn_radius_m": turn_radius(e.airspeed_max, e.max_lateral_accel)}
 
+    def membership(self) -> dict[str, list[list[Any]]]:
+        """Each agent's agreed team over time: [t, N, members] at every change."""
+        ids = self.mission.team.sysids
+        out: dict[str, list[list[Any]]] = {}
+        last: dict[int, tuple[int, int]] = {}
+        for row in self.ticks:
+            if len(row) <= _TEAM:
+                continue
+            key = (int(row[21]), int(row[_TEAM]))
+            if last.get(row[1]) != key:
+                last[row[1]] = key
+                members = [s for i, s in enumerate(ids) if key[1] >= 0 and key[1] >> i & 1]
+                out.setdefault(str(row[1]), []).append([row[0], key[0], members])
+        return out
+
+    def coherent_from(self, t_from: float, vl_tol: float = 1.0, blip_s: float = 1.0) -> float | None:
+        """The first time from ``t_from`` after which, to the end, the team is one: every agent
+        ticking in one phase, every agent that does not hold alone (a joiner outside the team, a
+        lone survivor under "hold") in one agreed team, their virtual leaders within ``vl_tol``
+        of each other; a disagreement shorter than ``blip_s`` (a phase change spreading by the
+        peer rule, one tick) does not count. None if it never is. Without the simulator's holding record (a daemon's
+        log), agents alone in their team are left out of the team check."""
+        by_t: dict[float, list[tuple]] = {}
+        known = len(self.tick_holding) == len(self.ticks)
+        for i, row in enumerate(self.ticks):
+            if row[0] >= t_from - 1e-6 and len(row) > _TEAM:
+                held = self.tick_holding[i] if known else bin(int(row[_TEAM]) & 0xFFFFFFFF).count("1") <= 1
+                by_t.setdefault(round(row[0], 1), []).append((row, held))
+        since: float | None = None
+        bad_since: float | None = None
+        for t in sorted(by_t):
+            rows = [r for r, _ in by_t[t]]
+            flying = [r for r, held in by_t[t] if not held]
+            teams = {int(r[_TEAM]) for r in flying}
+            vl = np.array([(r[10], r[11]) for r in flying]) if flying else np.zeros((0, 2))
+            ok = (len({r[2] for r in rows}) == 1 and len(teams) <= 1
+                  and (len(vl) < 2 or float(np.ptp(vl, axis=0).max()) <= vl_tol))
+            if ok:
+                since = since if since is not None else t
+                bad_since = None
+            else:
+                bad_since = bad_since if bad_since is not None else t
+                if t - bad_since >= blip_s - 1e-6:
+                    since = None
+        return since
+
     def report(self) -> dict[str, Any]:
         tr = self.transitions()
         formation: dict[str, Any] = {"pair_error_m": _stats(np.zeros(0)), "radius_error_m": _stats(np.zeros(0))}
@@ -215,8 +271,19 @@ class FlightRecord:
             "rejected": dict(self.rejected),
             "bus": dict(self.counters),
             "agents": [{"sysid": s, "phases": h} for s, h in sorted(self.phases.items())],
+            "link_faults": self.link_faults,
+            "membership": self.membership(),
+            "healing": self._healing(),
             "events": self.events,
         }
+
+    def _healing(self) -> dict[str, Any] | None:
+        """After the last link fault ends: when the team is one again (``coherent_from``)."""
+        if not self.link_faults:
+            return None
+        healed = max(float(w["end"]) for w in self.link_faults)
+        t = self.coherent_from(healed)
+        return {"healed_at": healed, "coherent_at": t, "healing_s": None if t is None else round(t - healed, 2)}
 
     def write(self, out: str | Path) -> dict[str, Any]:
         """Write report.json, truth.csv and ticks.csv into ``out``; return the report."""
@@ -243,6 +310,9 @@ class FlightRecord:
         return rep
 
 
+_TEAM = TICK_COLUMNS.index("team")
+
+
 def record_from_logs(mission: Mission, truth_csv: Path, log_dir: Path, epoch: float) -> FlightRecord:
     """A flight record from real processes: the stub's truth.csv and the daemons' logs.
 
@@ -266,14 +336,14 @@ def record_from_logs(mission: Mission, truth_csv: Path, log_dir: Path, epoch: fl
         P[inv, k] = np.stack([e, n, u, np.ones_like(e)], axis=1)
         rec.t_truth = list(times)
         rec.truth_rows = list(P)
-    ints = {"sysid", "phase", "epoch", "flags", "N", "M"}
+    ints = {"sysid", "phase", "epoch", "flags", "N", "M", "team", "heard"}
     for path in sorted(log_dir.glob("ticks-*.csv")):
         with path.open() as f:
             for r in csv.DictReader(f):
                 try:
                     row = tuple(
                         round(float(r[c]) - epoch, 2) if c == "t" else int(r[c]) if c in ints else float(r[c])
-                        for c in TICK_COLUMNS
+                        for c in TICK_COLUMNS if c in r
                     )
                 except (TypeError, ValueError):
                     continue  # a line torn by a killed process

@@ -14,9 +14,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from onboard.core import AgentCore, AttitudeTarget, OwnState, Tick
+from onboard.membership import Rules
 from onboard.mission import Mission, Team
 from onboard.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable, Phase
 from sitl.autopilot import Autopilot
+from sitl.links import LinkPlan
 from sitl.model import ideal_params, wind_components
 from sitl.report import FlightRecord
 
@@ -40,6 +42,8 @@ class SimConfig:
     tail_s: float = 10.0  # flown after the route is complete
     hold_s: float = 120.0  # flown with every live agent alone and holding (safety.lone = "hold")
     airframe: str = "arduplane"  # the stub fitted to ArduPlane SITL, or "ideal" (sitl.model.ideal_params)
+    links: LinkPlan = field(default_factory=LinkPlan)  # the peer bus's link faults (sitl/links.py)
+    membership: Rules | None = None  # the agreed-team rules (onboard/membership.py); None: the default
 
 
 @dataclass(eq=False)
@@ -81,7 +85,7 @@ class _Agent:
 def _aged(cache: dict[int, PeerState], msg: tuple[float, PeerState], now: float) -> PeerState:
     """The state of ``msg`` as received at ``now``, kept in ``cache`` for the other receivers."""
     t_sent, s = msg
-    q = cache[id(msg)] = PeerState(s.sysid, s.kin, s.phase, s.epoch, s.flags, now - t_sent)
+    q = cache[id(msg)] = PeerState(s.sysid, s.kin, s.phase, s.epoch, s.flags, now - t_sent, s.team, s.heard)
     return q
 
 
@@ -122,11 +126,15 @@ class Simulation:
                 },
                 model=ideal_params() if cfg.airframe == "ideal" else None,
             )
-            self.agents.append(_Agent(sysid, ap, AgentCore(m, sysid), boot, box))
+            core = AgentCore(m, sysid)
+            if cfg.membership is not None:
+                core.manager.rules = cfg.membership
+            self.agents.append(_Agent(sysid, ap, core, boot, box))
         self._by_sysid = {a.sysid: a for a in self.agents}
         self._alive_ids: frozenset[int] = frozenset()
         self.kills = dict(cfg.kills)
         self.record = FlightRecord(m, cfg.n)
+        self.record.link_faults = cfg.links.windows()
         # (delivery time, seq, sender, receivers' sysids, (t_sent, state)), a heap
         self._bus: list[tuple[float, int, int, frozenset[int], tuple[float, PeerState]]] = []
         self._seq = 0
@@ -187,7 +195,9 @@ class Simulation:
             if cfg.abort_in_phase is not None and self.aborted_at is None:
                 self._maybe_abort(now, cfg.abort_in_phase)
             live = [a for a in self.agents if a.alive(now)]
-            if live and all(a.last and a.last.decision.flags & Flag.COMPLETE for a in live):
+            # A joiner holding outside the team (onboard/membership.py) waits for the operator.
+            if live and all(a.last and (a.last.decision.flags & Flag.COMPLETE or a.last.decision.setting.holding)
+                            for a in live) and any(a.last.decision.flags & Flag.COMPLETE for a in live):
                 done_at = done_at if done_at is not None else now
                 if now - done_at >= cfg.tail_s:
                     break
@@ -226,12 +236,14 @@ class Simulation:
     def _publish(self, now: float, a: _Agent, own: OwnState, tick: Tick, alive: list[_Agent]) -> None:
         """Put ``a``'s state on the bus to every other agent in ``alive`` (those alive now)."""
         d = tick.decision
-        msg = (now, PeerState(a.sysid, Kinematics(own.pos, own.vel), d.phase, d.epoch, d.flags, 0.0))
+        msg = (now, PeerState(a.sysid, Kinematics(own.pos, own.vel), d.phase, d.epoch, d.flags, 0.0,
+                              d.team_mask, d.heard_mask))
         cfg = self.cfg
         delay = cfg.latency_ms / 1000.0
         # Receivers that share a delivery time share one bus entry (N entries per tick, not
         # N²); the loss and jitter draws are the same, in the same order, as one per receiver.
-        if cfg.loss <= 0 and cfg.jitter_ms <= 0:
+        links = cfg.links if cfg.links and cfg.links.active(now) else None
+        if cfg.loss <= 0 and cfg.jitter_ms <= 0 and links is None:
             # Every live agent, the sender too: its own state lands under its own sysid.
             self._seq += 1
             heapq.heappush(self._bus, (now + delay, self._seq, a.sysid, self._alive_ids, msg))
@@ -239,6 +251,9 @@ class Simulation:
         batch = []
         for b in alive:
             if b is a:
+                continue
+            if links is not None and links.blocked(a.sysid, b.sysid, now):
+                self.record.count("cut")
                 continue
             if cfg.loss > 0 and self.rng.random() < cfg.loss:
                 self.record.count("lost")

@@ -57,7 +57,7 @@ def test_round_trip(msg: object) -> None:
 
 def test_sizes() -> None:
     assert STATE_SIZE <= 64, "docs/design.md: a state fits in 64 bytes with its tag"
-    assert len(STATE.encode(KEY)) == STATE_SIZE == 55
+    assert len(STATE.encode(KEY)) == STATE_SIZE == 63  # version 2: team and heard masks
     assert len(COMMAND.encode(KEY)) == COMMAND_SIZE
     assert len(ACK.encode(KEY)) == ACK_SIZE
     assert len(EVENT.encode(KEY)) == EVENT_SIZE
@@ -118,7 +118,8 @@ def test_refusals_and_their_reasons() -> None:
     assert _reason(b"") == "decode"
     assert _reason(good[:-1]) == "decode"  # truncated
     assert _reason(good + b"\x00") == "decode"  # oversized
-    assert _reason(b"\x02" + good[1:]) == "decode"  # unknown version
+    assert _reason(b"\x03" + good[1:]) == "decode"  # unknown version
+    assert _reason(b"\x01" + good[1:]) == "decode"  # version 1 (a state without the masks)
     assert _reason(good[:1] + b"\x09" + good[2:]) == "decode"  # unknown type
     assert _reason(good, OTHER_KEY) == "auth"  # wrong key
     flipped = bytearray(good)
