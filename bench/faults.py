@@ -5,7 +5,8 @@ circling under safety.lone = "hold"), the largest excursion from the mission are
 the least 3-D separation (m; safety.min_separation is 8 in paper.toml), the time from the end of a link fault
 to one team (s: one phase, one agreed team, one VL within 1 m), each live agent's N at the end
 ("h": holding outside the team on the waiting circle),
-the time from a loss (or the end of a link fault) in Phase 4 to every pair within 1 m of d0 (s),
+the time from a loss (or the end of a link fault) in Phase 4 until,
+after the last change of any team, every pair has kept within 1 m of d0 for 10 s (s),
 the phase-4 pair error p95 (m) and the verdict. Run: `python bench/faults.py [--phase P] [--fault F]`.
 """
 

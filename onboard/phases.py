@@ -10,8 +10,11 @@ What we add to the paper, which assumed ideal all-to-all links:
   peer's state as if it had received the command itself, so none is left behind;
 - an agent advances on its own criteria only when no live member is behind it, so no agent
   runs more than one phase ahead of any live peer;
-- N and M follow the live membership (peers heard within the timeout, on the circle or
-  beyond): a member lost in any phase leaves the others re-forming with N-1.
+- N and M follow the agreed team (onboard/membership.py): in Phases 0-1 the peers heard on the
+  circle; from the `go` on, a silent member keeps its slot as a ghost while a peer still hears
+  it or for ``Rules.hold_s``, a joiner is not taken in and holds, and a side without a majority
+  of its team does not advance the phase: a member lost leaves the others re-forming with N-1
+  after the hold-off.
 """
 
 from __future__ import annotations
@@ -255,7 +258,7 @@ class PhaseManager:
     # The nominal ground speed of Table I, set by the core for the wind (onboard/wind.py);
     # None: the mission's V0 = |omega0|·R0.
     ground_speed: float | None = None
-    _last_setting: tuple[tuple[int, float | None, int], Setting] | None = field(default=None, repr=False)
+    _last_setting: tuple[tuple[int, float | None, int, bool], Setting] | None = field(default=None, repr=False)
     _alone: bool = field(default=False, repr=False)
     rules: Rules = field(default_factory=Rules)
     _membership: Membership | None = field(default=None, repr=False)

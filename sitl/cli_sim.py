@@ -87,6 +87,10 @@ def main(args: argparse.Namespace) -> int:
         f"{mission.safety.vertical_margin:g} m of altitude: {'none' if hsep is None else f'{hsep:.1f} m'}); "
         f"max excursion {rep['excursion_m']['max_m']:.1f} m -> {args.out}"
     )
+    if rep["healing"]:
+        h = rep["healing"]
+        print(f"link faults {', '.join(w['spec'] for w in rep['link_faults'])}: one team again "
+              + ("never" if h["healing_s"] is None else f"{h['healing_s']:.1f} s after {h['healed_at']:g} s"))
     return 0 if rep["completed"] or rep["held"] else 1
 
 

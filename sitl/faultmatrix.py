@@ -49,7 +49,8 @@ def fault_times(mission: Mission) -> dict[int, float]:
 
 def config(fault: str, t: float) -> SimConfig:
     """The simulation of one cell: ``fault`` at ``t``."""
-    base = {"n": 3, "seed": 0, "max_time": 1200.0}
+    # 2 min circling the last waypoint after the route: a formation re-forming late has the time.
+    base = {"n": 3, "seed": 0, "max_time": 1200.0, "tail_s": 120.0}
     if fault == "lone survivor":
         return SimConfig(**base, kills=((1, t), (2, t)))
     if fault == "two survivors":
@@ -79,7 +80,7 @@ class Cell:
     excursion_m: float
     min_separation_m: float
     healing_s: float | None  # link faults: end of the fault to one team
-    reform_s: float | None  # Phase 4: from the loss (or the end of the link fault) to the formation re-formed
+    reform_s: float | None  # Phase 4: from the loss (or the end of the link fault) to re-formed (reformed_after)
     final_n: dict[int, int]  # each agent's N at the end
     final_phase: dict[int, int]
     outside: frozenset[int]  # holding outside the team at the end (shown "1h")
@@ -116,7 +117,7 @@ def run_cell(mission: Mission, phase: int, fault: str) -> Cell:
     final_phase = {s: int(r[2]) for s, r in last.items()}
     heal = rep["healing"]["healing_s"] if rep["healing"] else None
     reform = None
-    if phase == 4 and fault not in ("late joiner", "lone survivor"):
+    if phase == 4 and fault not in ("lone survivor", "late joiner"):
         t_event = rep["healing"]["healed_at"] if rep["healing"] else t
         reform = reformed_after(rec, t_event)
     why = []
@@ -140,12 +141,19 @@ def run_cell(mission: Mission, phase: int, fault: str) -> Cell:
                 rep["formation"]["pair_error_m"]["p95"], wall, not why, " ".join(why))
 
 
-def reformed_after(rec: Any, t_event: float, tol: float = REFORM_TOL_M) -> float | None:
-    """Seconds from ``t_event`` until every neighbour pair of the live team stays within ``tol``
-    of d0 to the end (from the truth); None if it never does."""
-    times, pairs, _ = rec.formation_series(t_event)
+def reformed_after(rec: Any, t_event: float, tol: float = REFORM_TOL_M, dwell_s: float = 10.0) -> float | None:
+    """Seconds from ``t_event`` until, after the last change of any agent's team from then on
+    (the hold-off dropping a lost member, a member taken back), every neighbour pair of the
+    live team has been within ``tol`` of d0 for ``dwell_s`` (from the truth); None if never."""
+    changes = [m[0] for hist in rec.membership().values() for m in hist if m[0] >= t_event]
+    t_change = max(changes, default=t_event)
+    times, pairs, _ = rec.formation_series(t_change)
     since = None
     for t, e in zip(times, pairs, strict=True):
-        ok = len(e) > 0 and float(np.max(e)) <= tol
-        since = (since if since is not None else t) if ok else None
-    return None if since is None else round(float(since) - t_event, 1)
+        if len(e) and float(np.max(e)) <= tol:
+            since = since if since is not None else t
+            if t - since >= dwell_s:
+                return round(float(since) - t_event, 1)
+        else:
+            since = None
+    return None

@@ -87,16 +87,28 @@ def test_isolating_3_in_phase_2(mission, old):
         assert all(m[0] < t0 for m in rep["membership"]["3"])
 
 
-@pytest.mark.parametrize("phase,fault", [(3, "partition 2|1 30 s"), (4, "one-way cut 30 s"), (2, "outage 10 s"),
-                                         (4, "rejoin after a 60 s cut")])
+# (phase, fault): the bound on the time to re-form in Phase 4 (s, measured in the comment).
+CELLS = {
+    (3, "partition 2|1 30 s"): None,
+    (3, "outage 10 s"): None,
+    (4, "one-way cut 30 s"): 5.0,  # 0.0: nothing changed
+    (4, "two survivors"): 45.0 + 30.0,  # 61.6: the 45 s hold-off, then N = 2
+    (4, "rejoin after a 60 s cut"): 40.0,  # 24.1 from the heal: 3 dropped after 45 s, taken back
+}
+
+
+@pytest.mark.parametrize("phase,fault", list(CELLS))
 def test_fault_matrix_cells(mission, phase, fault):
     c = run_cell(mission, phase, fault)
     assert c.ok, c.row()
     assert c.completed and c.excursion_m <= BOUND and c.min_separation_m >= mission.safety.min_separation
-    assert c.healing_s is not None and c.healing_s <= HEAL_BOUND_S
     assert len(set(c.final_phase.values())) == 1
-    if fault != "rejoin after a 60 s cut":
-        assert set(c.final_n.values()) == {3} and not c.outside
+    survivors = 2 if fault == "two survivors" else 3
+    assert set(c.final_n.values()) == {survivors} and not c.outside
+    if "survivors" not in fault:
+        assert c.healing_s is not None and c.healing_s <= HEAL_BOUND_S
+    if CELLS[phase, fault] is not None:
+        assert c.reform_s is not None and c.reform_s <= CELLS[phase, fault]
 
 
 def test_a_late_joiner_holds_and_the_formation_is_undisturbed(mission):
