@@ -20,13 +20,14 @@ TRUTH_COLUMNS: Final[tuple[str, ...]] = ("t", "sysid", "lat", "lon", "alt_m")
 TICK_COLUMNS: Final[tuple[str, ...]] = (
     "t", "sysid", "phase", "epoch", "flags", "x", "y", "z", "vx", "vy", "vl_x", "vl_y", "r", "r0",
     "potential", "potential_min", "acc_x", "acc_y", "cmd_airspeed", "cmd_course", "cmd_alt", "N", "M",
-    "airspeed", "roll", "cmd_roll", "turn_eff",
+    "airspeed", "roll", "cmd_roll", "turn_eff", "team", "heard",
 )
 
 #: The top-level keys of report.json, in the order the writer puts them.
 REPORT_KEYS: Final[tuple[str, ...]] = (
     "n", "completed", "geometry", "sim_s", "wall_s", "transitions", "formation", "min_separation_m",
-    "min_separation_horizontal_m", "excursion_m", "held", "potential", "rejected", "bus", "agents", "events",
+    "min_separation_horizontal_m", "excursion_m", "held", "potential", "rejected", "bus", "agents",
+    "link_faults", "membership", "healing", "events",
 )
 
 #: report.json "geometry": what a plot of the flight needs of the mission (ENU m about "origin").

@@ -9,6 +9,7 @@ import time
 from onboard.mission import MissionError, load
 from sitl.cli_vehicles import _count, _nonneg, _wind, _wrap
 from sitl.faults import parse_at
+from sitl.links import LinkPlan, parse_cut, parse_outage, parse_partition, plan_sysids
 from sitl.sim import SimConfig, Simulation, team_mission
 
 HELP = "fly a mission file in lockstep (vehicles + the daemon's core + an in-memory peer bus)"
@@ -34,6 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kill", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T")
     p.add_argument("--join", type=_wrap(parse_at), action="append", default=[], metavar="SYSID@T",
                    help="the vehicle boots at T instead of 0")
+    p.add_argument("--partition", type=_wrap(parse_partition), action="append", default=[],
+                   metavar="A,B|C@T1-T2", help="the groups do not hear each other from T1 to T2")
+    p.add_argument("--cut", type=_wrap(parse_cut), action="append", default=[], metavar="SRC>DST@T1-T2",
+                   help="SRC's messages do not reach DST from T1 to T2")
+    p.add_argument("--outage", type=_wrap(parse_outage), action="append", default=[], metavar="T1-T2",
+                   help="no agent hears any other from T1 to T2")
     p.add_argument("--no-auto-go", action="store_true", help="do not give the operator's go")
     p.add_argument("--airframe", choices=("arduplane", "slip", "ideal"), default="arduplane",
                    help="the stub fitted to ArduPlane SITL (default), the same with ArduPlane's sideslip in "
@@ -56,10 +63,15 @@ def main(args: argparse.Namespace) -> int:
                 print(f"vl-sitl sim: {flag} {sysid}@..: sysid {sysid} is not in the team {list(sysids)}",
                       file=sys.stderr)
                 return 2
+    links = LinkPlan(tuple(args.partition), tuple(args.cut), tuple(args.outage))
+    bad = sorted(plan_sysids(links) - set(sysids))
+    if bad:
+        print(f"vl-sitl sim: link faults name sysid {bad[0]}, not in the team {list(sysids)}", file=sys.stderr)
+        return 2
     cfg = SimConfig(
         n=n, seed=args.seed, latency_ms=args.latency, jitter_ms=args.jitter, loss=args.loss,
         gps_noise=args.gps_noise, wind=args.wind, kills=tuple(args.kill), joins=tuple(args.join),
-        auto_go=not args.no_auto_go, max_time=args.max_time, airframe=args.airframe,
+        auto_go=not args.no_auto_go, max_time=args.max_time, airframe=args.airframe, links=links,
     )
     t0 = time.perf_counter()
     sim = Simulation(mission, cfg)
@@ -76,6 +88,10 @@ def main(args: argparse.Namespace) -> int:
         f"{mission.safety.vertical_margin:g} m of altitude: {'none' if hsep is None else f'{hsep:.1f} m'}); "
         f"max excursion {rep['excursion_m']['max_m']:.1f} m -> {args.out}"
     )
+    if rep["healing"]:
+        h = rep["healing"]
+        print(f"link faults {', '.join(w['spec'] for w in rep['link_faults'])}: one team again "
+              + ("never" if h["healing_s"] is None else f"{h['healing_s']:.1f} s after {h['healed_at']:g} s"))
     return 0 if rep["completed"] or rep["held"] else 1
 
 

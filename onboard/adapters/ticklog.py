@@ -30,4 +30,5 @@ def tick_row(now: float, sysid: int, own: Any, tick: Any) -> tuple:
         d.setting.N, d.setting.M,
         own.airspeed, math.degrees(own.roll) if own.roll is not None else math.nan,
         math.degrees(c.roll) if c else math.nan, tick.turn_eff,
+        -1 if d.team_mask is None else d.team_mask, -1 if d.heard_mask is None else d.heard_mask,
     )
