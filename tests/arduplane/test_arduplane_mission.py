@@ -59,7 +59,7 @@ def test_paper_mission_on_arduplane(tmp_path: Path, speedup: float) -> None:
         assert sum(d["command_nacks"].values()) <= 30, d["command_nacks"]
     if not rep["completed"] and "4" not in tr:
         # Before the velocity filter (docs/design.md: ArduPlane's sideslip in rolls rang with the
-        # laws' velocity feedback) 5 runs in 10 stayed in Phase 3; since, none in 7. Should it come
+        # laws' velocity feedback) 5 runs in 10 stayed in Phase 3; since, none in 9. Should it come
         # back, the tier says so by name rather than as a bare timeout.
         pytest.xfail(f"the team stayed in Phase 3 (entered at {tr['3']:.0f} s): the Phase-3 stall is back")
     assert rc == 0 and rep["completed"], out
