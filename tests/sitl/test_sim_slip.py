@@ -29,7 +29,7 @@ def test_the_velocity_filter_holds_the_formation_on_a_slipping_airframe():
     assert load(PAPER).autopilot.velocity_filter_s == 0.3
     raw, raw_ticks = _fly(0.0)
     rep, ticks = _fly(0.3)
-    # Measured: 8.9 m and 7.5 deg of roll swing in Phase 3 unfiltered; 0.17 m and 5.4 deg filtered.
+    # Measured on this code: p95 8.45 m unfiltered, 0.17 m filtered (seed 0).
     assert raw["formation"]["pair_error_m"]["p95"] >= 3.0
     assert rep["completed"]
     assert rep["formation"]["pair_error_m"]["p95"] <= 0.5
