@@ -94,7 +94,8 @@ def _counts_text(counts: dict[str, int]) -> str:
 def render(view: SwarmView) -> Any:
     """The status table of every known agent, and a line of what the GCS itself rejected.
 
-    ``clock s``: the agent's autopilot clock minus the swarm clock (that of the ``ref`` agent);
+    ``clock s``: the agent's autopilot clock minus the team's median clock (``ref`` marks the
+    agent whose clock the console's ages follow);
     ``peer clock s``: the largest offset the agent measured among its peers, and which peer.
     Offsets past the warning threshold (1 s) are yellow.
     """
@@ -108,6 +109,7 @@ def render(view: SwarmView) -> Any:
         table.add_column(col, justify="right" if col not in ("mode", "ready", "flags", "rejected") else "left")
     warn = view.config.clocks.warn_offset_ms * 1e-3
     ref = view.clock_reference
+    offsets = view.clock_offsets()
     for k, a in view.agents().items():
         st, status = a.state, a.status
         age = view.link_age(k)
@@ -129,7 +131,7 @@ def render(view: SwarmView) -> Any:
             "-" if st is None else f"{st.alt:.1f}",
             "-" if status is None or status.slot_distance is None else f"{status.slot_distance:.1f}",
             age_text,
-            _offset_text(view.clock_offset(k), warn) + (" ref" if k == ref else ""),
+            _offset_text(offsets.get(k), warn) + (" ref" if k == ref else ""),
             "-" if status is None or status.clock_offset is None
             else f"{_offset_text(status.clock_offset, warn)} ({status.clock_peer})",
             ready,

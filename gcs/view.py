@@ -29,6 +29,7 @@ re-entrant :class:`threading.Condition`, which :meth:`SwarmView.wait_for` waits 
 from __future__ import annotations
 
 import logging
+import statistics
 import threading
 import time
 from collections import deque
@@ -181,6 +182,19 @@ class SwarmView:
         with self._cond:
             off = self._rx.freshness.offset_ms(sysid)
             return None if off is None else off * 1e-3
+
+    def clock_offsets(self) -> dict[int, float]:
+        """Each accepted agent's autopilot clock minus the team's median clock, s.
+
+        Relative to the median, not to the reference, so that the odd clock is the one shown
+        off whichever agent happened to be heard first (with 1-3 on one clock and 4 at +3 s,
+        4 reads +3 even when it is the reference)."""
+        with self._cond:
+            offs = {k: x * 1e-3 for k, x in self._rx.freshness.offsets().items()}
+        if not offs:
+            return {}
+        mid = statistics.median(offs.values())
+        return {k: x - mid for k, x in offs.items()}
 
     @property
     def clock_reference(self) -> int | None:

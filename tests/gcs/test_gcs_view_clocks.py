@@ -76,3 +76,16 @@ def test_an_odd_first_reference_is_abandoned() -> None:
     assert abs(view.clock_refused()[1] - 1000.0) < 0.5
     assert abs(view.clock_offset(3) - view.clock_offset(2) - 0.2) < 0.01
     assert view.rejected()["future"] >= 15  # 1's states once the new clock is fitted (0.5 s after the switch)
+
+
+def test_an_odd_reference_within_the_limit_is_still_the_one_shown_off() -> None:
+    """4 is heard first and becomes the reference, but 1-3 share a clock 3 s behind it (the
+    CI case: within the limit, so nobody is refused): the status offsets are taken from the
+    team's median clock, so 4 reads +3 s and 1-3 read 0."""
+    wall = Wall()
+    view = SwarmView(None, SW, KEY, wall=wall)
+    run(view, wall, {4: 3.0, 1: 0.0, 2: 0.0, 3: 0.0}, 3.0)
+    assert view.clock_reference == 4
+    offs = view.clock_offsets()
+    assert offs[4] == pytest.approx(3.0, abs=0.01)
+    assert all(offs[k] == pytest.approx(0.0, abs=0.01) for k in (1, 2, 3))
