@@ -68,9 +68,10 @@ class FlightRecord:
     sim_s: float = 0.0
     wall_s: float = 0.0
     link_faults: list[dict[str, Any]] = field(default_factory=list)  # sitl.links.LinkPlan.windows()
-    # per truth row, who flies in the team: a joiner holding outside it is no part of its formation
+    # per truth row, who flies in the formation: a joiner taking off, or holding outside the
+    # team, is no part of it (800 m off, it once made the formation's p95 800 m)
     team_rows: list[np.ndarray] = field(default_factory=list)
-    _holding: dict[int, bool] = field(default_factory=dict)
+    _outside: dict[int, bool] = field(default_factory=dict)
     tick_holding: list[bool] = field(default_factory=list)  # per tick row: holding outside any team
 
     def truth(self, now: float, agents: list) -> None:
@@ -80,11 +81,11 @@ class FlightRecord:
             row[i] = (s.east, s.north, s.alt - self.mission.origin.alt, 1.0 if a.alive(now) else 0.0)
         self.t_truth.append(now)
         self.truth_rows.append(row)
-        self.team_rows.append(np.array([not self._holding.get(a.sysid, False) for a in agents]))
+        self.team_rows.append(np.array([not self._outside.get(a.sysid, True) for a in agents]))
 
     def tick(self, now: float, sysid: int, own, tick) -> None:
         d = tick.decision
-        self._holding[sysid] = bool(d.setting.holding)
+        self._outside[sysid] = bool(d.setting.holding) or d.phase < 3
         hist = self.phases.setdefault(sysid, [])
         if not hist or hist[-1][0] != d.phase:
             hist.append([d.phase, round(now, 2)])

@@ -79,6 +79,10 @@ class TeamView:
     team_mask: int
     heard_mask: int
     events: tuple[str, ...] = ()
+    # Ghosts that no peer on this side hears either: the side does not change phase while one
+    # is held (until heard again or dropped), so that a member cut off does not come back to a
+    # formation that has flown on without it.
+    unheard: tuple[int, ...] = ()
 
 
 @dataclass
@@ -174,16 +178,18 @@ class Membership:
         # Alone while peers of this epoch are heard that no team of ours takes in: a joiner, or a
         # member dropped and heard again too far from the team. It holds on the waiting circle.
         outsider = len(team) == 1 and bool(np.any(~real & same & on_circle & ~legacy))
-        return self._done(now, team, real, ghosts, quorate, outsider, heard_all, events, prev)
+        unheard = tuple(g for g in ghosts if g not in relayed)
+        return self._done(now, team, real, ghosts, quorate, outsider, heard_all, events, prev, unheard)
 
     def _done(self, now: float, team: frozenset[int], real: np.ndarray, ghosts: tuple[int, ...], quorate: bool,
-              outsider: bool, heard: frozenset[int], events: list[str], prev: frozenset[int]) -> TeamView:
+              outsider: bool, heard: frozenset[int], events: list[str], prev: frozenset[int],
+              unheard: tuple[int, ...] = ()) -> TeamView:
         self.team = team
         for s in list(self.offsets):
             if s not in team:
                 del self.offsets[s]
         return TeamView(np.asarray(real, dtype=bool), ghosts, team, quorate, outsider,
-                        mask_of(team, self.team_ids), mask_of(heard, self.team_ids), tuple(events))
+                        mask_of(team, self.team_ids), mask_of(heard, self.team_ids), tuple(events), unheard)
 
     def ghost_rows(self, now: float, ghosts: Sequence[int], centroid: bool, X: np.ndarray, V: np.ndarray,
                    beacon: tuple[float, float], omega0: float) -> tuple[np.ndarray, np.ndarray]:

@@ -479,8 +479,9 @@ class PhaseManager:
                 flags |= _PATTERN
 
         def behind() -> bool:
-            # Without a majority of its team heard, a side waits (onboard/agent/membership.py).
-            if self._team is not None and not self._team.quorate:
+            # Without a majority of its team heard, or with a member nobody on its side hears
+            # (held as a ghost until the hold-off), a side waits (onboard/agent/membership.py).
+            if self._team is not None and (not self._team.quorate or self._team.unheard):
                 return True
             return bool(np.any((members.phase < self.phase) & (members.epoch == self.epoch)))
 
