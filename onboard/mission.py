@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -25,16 +26,26 @@ log = logging.getLogger("vlswarm.mission")
 # Bounds of a mission that makes physical sense for a small fixed-wing team; a value outside
 # is a typo or a unit error (degrees for radians, km for m, a lat/lon of 0), refused by name.
 MAX_RANGE_M = 50_000.0  # WP0, the waypoints and the circle's centre within this of the origin
+MAX_AREA_M = 50_000.0  # ... and within this of each other (the waiting circle's edge counts)
 MIN_BASE_ALT = 10.0  # m above the origin: below, the lowest layer is in the trees
 MAX_TOP_ALT = 5_000.0  # m above the origin, the highest layer
-AIRSPEED_RANGE = (5.0, 100.0)  # m/s, envelope.airspeed_min >= 5, airspeed_max <= 100
+# m/s: a small fixed wing stalls above 5 and is not one beyond 60 (100 m/s is 360 km/h; the
+# stub's and ArduPlane's default airframes fly 9-22 m/s)
+AIRSPEED_RANGE = (5.0, 60.0)
 BANK_RANGE = (5.0, 75.0)  # deg
 TELEMETRY_TIMEOUT_RANGE = (0.2, 10.0)  # s: beyond 10 s the telemetry failsafe is off in effect
 PEER_TIMEOUT_RANGE = (0.2, 30.0)  # s
 MAX_GAIN = 1e4
+# The gains in 1/s and 1/s² set time scales: sqrt(K_r) above 3.2 rad/s (a 2 s period), or a
+# damping time 1/K_rdot below 0.1 s (one tick), asks a faster response than a fixed wing's course
+# (autopilot.tau_course, 2.5 s) and roll (0.4 s on ArduPlane) give: the loop chatters on its limits.
+RATE_GAIN_MAX = {"K_r": 10.0, "K_rdot": 10.0, "K_vl_r": 10.0, "K_vl_v": 10.0}
+TICK_S = 0.1  # s, the daemon's tick: one GLOBAL_POSITION_INT at the 10 Hz the daemon asks for
+MIN_VERTICAL_MARGIN = 2.0  # m: altitude holds are good to a few metres, not to less
 #: Keys that used to exist, and why they are gone: refused with that reason, not ignored.
 REMOVED_KEYS = {
-    "peers.rate_hz": "removed: states are published at every tick, 10 Hz of the autopilot's position",
+    "peers.rate_hz": "no longer used (removed): states are published at every tick, 10 Hz of the "
+                     "autopilot's position",
 }
 
 
@@ -320,22 +331,29 @@ class Mission:
 # Loading
 
 
-def load(path: str | Path) -> Mission:
-    """Read and validate a mission file; raises MissionError naming the problem."""
+def load(path: str | Path, sysids: Sequence[int] | None = None) -> Mission:
+    """Read and validate a mission file; raises MissionError naming the problem.
+
+    ``sysids``: validate it for that team instead of ``team.sysids`` (``vl-sitl sim -n``): the
+    checks on the team's size (M divides N, the highest layer, the splay on one layer) hold for
+    the team that flies.
+    """
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise MissionError(f"cannot read mission file {str(p)!r}: {exc.strerror}") from None
-    return loads(text, source=str(p))
+    return loads(text, source=str(p), sysids=sysids)
 
 
-def loads(text: str, source: str = "<mission>") -> Mission:
-    """Validate a mission given as TOML text."""
+def loads(text: str, source: str = "<mission>", sysids: Sequence[int] | None = None) -> Mission:
+    """Validate a mission given as TOML text (``sysids`` as for :func:`load`)."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise MissionError(f"{source}: not valid TOML: {exc}") from None
+    if sysids is not None and isinstance(doc.get("team"), dict):
+        doc["team"]["sysids"] = list(sysids)
     try:
         return _build(doc)
     except MissionError as exc:
@@ -349,6 +367,8 @@ _SECTIONS = {
 
 
 def _build(doc: dict[str, Any]) -> Mission:
+    # Warnings are logged only once the whole mission is accepted: a refused one is one line.
+    warn: list[tuple[Any, ...]] = []
     _no_unknown(doc, _SECTIONS, "")
     for required in ("team", "origin", "waiting", "route"):
         if required not in doc:
@@ -360,8 +380,8 @@ def _build(doc: dict[str, Any]) -> Mission:
         raise MissionError(f"origin.lat = {origin.lat}: the local frame is not flat this close to a pole")
     _within(origin.alt, "origin.alt", -500.0, 9000.0, "m AMSL")
     if origin.lat == 0.0 and origin.lon == 0.0:
-        log.warning("origin = (0, 0): the value of an unset field; ArduPlane also reports 0, 0 before its "
-                    "EKF has an origin, which the daemon takes as no position")
+        warn.append(("origin = (0, 0): the value of an unset field; ArduPlane also reports 0, 0 before its "
+                     "EKF has an origin, which the daemon takes as no position",))
     team_t = _table(doc, "team")
     _no_unknown(team_t, {"name", "sysids"}, "team")
     name = team_t.get("name", "vlswarm")
@@ -441,6 +461,11 @@ def _build(doc: dict[str, Any]) -> Mission:
     if acc <= 0:
         raise MissionError(f"route.acceptance_radius = {acc}: must be positive")
     _within(acc, "route.acceptance_radius", 0.0, 2000.0, "m")
+    if acc < V0 * TICK_S:
+        raise MissionError(
+            f"route.acceptance_radius = {acc:g}: below V0 x {TICK_S:g} s = {V0 * TICK_S:.1f} m, the virtual "
+            "leader's travel in one tick: it can pass a waypoint between two ticks and circle it for ever"
+        )
     d1 = math.dist(points[0].as_tuple(), center.as_tuple())
     if d1 <= R0:
         raise MissionError(
@@ -448,6 +473,7 @@ def _build(doc: dict[str, Any]) -> Mission:
             "departure point X_d needs WP1 outside the waiting circle"
         )
     route = Route(waypoints=points, acceptance_radius=acc)
+    _check_area(waiting, route)
 
     altitudes = _dataclass(Altitudes, doc.get("altitudes", {}), "altitudes")
     if altitudes.base < MIN_BASE_ALT:
@@ -473,6 +499,10 @@ def _build(doc: dict[str, Any]) -> Mission:
         if isinstance(v, float) and v > MAX_GAIN:
             raise MissionError(f"gains.{g.name} = {v}: above {MAX_GAIN:g}, not a gain this controller "
                                "can fly (a unit or exponent typo?)")
+        if g.name in RATE_GAIN_MAX and v > RATE_GAIN_MAX[g.name]:
+            raise MissionError(f"gains.{g.name} = {v:g}: above {RATE_GAIN_MAX[g.name]:g}, a response faster "
+                               "than a fixed wing's course and roll follow (the default is "
+                               f"{getattr(Gains(), g.name):g})")
     for name in ("K_r", "K_rdot", "K_theta", "K_pattern", "vl_max_accel"):
         if getattr(gains, name) <= 0:
             raise MissionError(f"gains.{name} = {getattr(gains, name)}: must be positive (Theorem 2.2)")
@@ -490,9 +520,16 @@ def _build(doc: dict[str, Any]) -> Mission:
     _within(safety.radius, "safety.radius", 0.0, 500.0, "m")
     _within(safety.min_separation, "safety.min_separation", 2.0, 500.0, "m")  # below 2 m: a wingspan
     _within(safety.gain, "safety.gain", 0.0, MAX_GAIN, "")
-    _within(safety.vertical_margin, "safety.vertical_margin", 0.0, 500.0, "m")
+    _within(safety.vertical_margin, "safety.vertical_margin", MIN_VERTICAL_MARGIN, 500.0,
+            "m (altitude holds are good to a few metres: a smaller margin takes altitude noise for separation)")
     _within(safety.horizon_s, "safety.horizon_s", 0.0, 60.0, "s")
-    _check_separation(team, altitudes, formation, safety, waiting)
+    _check_separation(team, altitudes, formation, safety, waiting, warn)
+    push = _push_at(safety.min_separation, safety)
+    if team.n > 1 and push < 0.1 * envelope.max_lateral_accel:
+        warn.append(("safety.gain = %g: the anti-collision pushes %.2f m/s² at safety.min_separation = %g m, "
+                     "less than 10 %% of the bank limit's %.1f m/s² (60 pushed 0.06 m/s² at 8 m, and two "
+                     "aircraft on a collision course met within 1 m)", safety.gain, push,
+                     safety.min_separation, envelope.max_lateral_accel))
     transitions = _dataclass(Transitions, doc.get("transitions", {}), "transitions")
     _positive(transitions, "transitions", tuple(f.name for f in fields(Transitions) if f.name != "synchronise"))
     if team.n > 1 and transitions.synchronise and altitudes.step < safety.vertical_margin:
@@ -542,26 +579,28 @@ def _build(doc: dict[str, Any]) -> Mission:
         )
     _within(peers.max_clock_offset, "peers.max_clock_offset", 0.0, 300.0, "s")
     if peers.timeout > 5.0:
-        log.warning("peers.timeout = %g s: a lost peer's last state is flown around for that long", peers.timeout)
+        warn.append(("peers.timeout = %g s: a lost peer's last state is flown around for that long", peers.timeout))
     if autopilot.telemetry_timeout > 5.0:
-        log.warning("autopilot.telemetry_timeout = %g s: for that long the daemon commands an aircraft it "
-                    "no longer hears", autopilot.telemetry_timeout)
+        warn.append(("autopilot.telemetry_timeout = %g s: for that long the daemon commands an aircraft it "
+                     "no longer hears", autopilot.telemetry_timeout))
     wind = _dataclass(WindSettings, doc.get("wind", {}), "wind")
     _positive(wind, "wind", ("filter_s",))
     _within(wind.filter_s, "wind.filter_s", 0.1, 600.0, "s")
     margin = min(V0 - envelope.airspeed_min, envelope.airspeed_max - V0)
     if margin < 2.0:
-        log.warning("waiting: V0 = %.1f m/s is %.1f m/s from the envelope %g..%g m/s; the controller has "
-                    "little room to speed up or slow down", V0, margin, envelope.airspeed_min,
-                    envelope.airspeed_max)
+        warn.append(("waiting: V0 = %.1f m/s is %.1f m/s from the envelope %g..%g m/s; the controller has "
+                     "little room to speed up or slow down", V0, margin, envelope.airspeed_min,
+                     envelope.airspeed_max))
     if gains.K_thetadot == 0.0:
-        log.warning("gains.K_thetadot = 0 (as the paper flew): the along-track speed is not regulated")
+        warn.append(("gains.K_thetadot = 0 (as the paper flew): the along-track speed is not regulated",))
     half = 0.5 * (envelope.airspeed_max - envelope.airspeed_min)
     if not 0.0 <= wind.airspeed_margin < half:
         raise MissionError(
             f"wind.airspeed_margin = {wind.airspeed_margin}: must be in [0, {half:g}), half the "
             f"envelope {envelope.airspeed_min}..{envelope.airspeed_max} m/s"
         )
+    for w_args in warn:
+        log.warning(*w_args)
     return Mission(
         team=team, origin=origin, waiting=waiting, route=route, envelope=envelope,
         altitudes=altitudes, formation=formation, gains=gains, safety=safety,
@@ -647,7 +686,7 @@ def _near(p: Point, key: str) -> Point:
 
 
 def _check_separation(team: Team, altitudes: Altitudes, formation: Formation, safety: Safety,
-                      waiting: Waiting) -> None:
+                      waiting: Waiting, warn: list[tuple[Any, ...]]) -> None:
     """Neighbours on layers too close to separate them vertically must be apart horizontally.
 
     With the layers less than ``safety.vertical_margin`` apart, only the formation's spacing d0 separates
@@ -664,14 +703,51 @@ def _check_separation(team: Team, altitudes: Altitudes, formation: Formation, sa
                 f"{margin:g} m) the aircraft share a layer, so d0 must be at least 2 x safety.min_separation "
                 f"= {2 * safety.min_separation:g} m"
             )
-        m = waiting.M or team.n
-        chord = 2 * waiting.R0 * math.sin(math.pi / m) if m > 1 else math.inf
+        if waiting.M is not None and team.n > waiting.M:
+            raise MissionError(
+                f"waiting.M = {waiting.M}: with altitudes.step = {altitudes.step:g} m (less than {margin:g} m) "
+                f"the aircraft share a layer, where an M-pattern puts N/M = {team.n // waiting.M} of them at "
+                f"one phase of the waiting circle, a collision; omit M (the splay, M = N) or set "
+                f"altitudes.step >= {margin:g}"
+            )
+        chord = 2 * waiting.R0 * math.sin(math.pi / team.n)
+        if chord < safety.min_separation:
+            raise MissionError(
+                f"waiting.R0 = {waiting.R0:g}: with altitudes.step = {altitudes.step:g} m (less than {margin:g} m) "
+                f"the aircraft share a layer, where the splay's neighbours are {chord:.1f} m apart, less than "
+                f"safety.min_separation = {safety.min_separation:g} m"
+            )
         if chord < 2 * safety.min_separation:
-            log.warning("waiting.R0 = %g: neighbours of the splay are %.1f m apart on one layer, less than "
-                        "2 x safety.min_separation", waiting.R0, chord)
+            warn.append(("waiting.R0 = %g: neighbours of the splay are %.1f m apart on one layer, less than "
+                         "2 x safety.min_separation", waiting.R0, chord))
     elif formation.d0 < safety.min_separation:
-        log.warning("formation.d0 = %g m is below safety.min_separation = %g m: only the altitude layers "
-                    "keep the neighbours apart", formation.d0, safety.min_separation)
+        warn.append(("formation.d0 = %g m is below safety.min_separation = %g m: only the altitude layers "
+                     "keep the neighbours apart", formation.d0, safety.min_separation))
+
+
+def _check_area(waiting: Waiting, route: Route) -> None:
+    """WP0, the waiting circle (to its edge) and the waypoints within MAX_AREA_M of each other.
+
+    Each is already within MAX_RANGE_M of the origin; this bounds the mission itself, whose
+    points could otherwise be 100 km apart on either side of the origin.
+    """
+    points = [("waiting.wp0", waiting.wp0, 0.0), ("waiting.center", waiting.center, waiting.R0)]
+    points += [(f"route.waypoints[{i}]", p, 0.0) for i, p in enumerate(route.waypoints)]
+    span, a, b = max(
+        (math.dist(p.as_tuple(), q.as_tuple()) + rp + rq, ka, kb)
+        for i, (ka, p, rp) in enumerate(points) for kb, q, rq in points[i + 1:]
+    )
+    if span > MAX_AREA_M:
+        raise MissionError(f"{b} is {span / 1000:.1f} km from {a} (the mission area spans at most "
+                           f"{MAX_AREA_M / 1000:g} km, the waiting circle to its edge)")
+
+
+def _push_at(d: float, safety: Safety) -> float:
+    """The anti-collision's acceleration (m/s²) at horizontal distance ``d``: the gradient of
+    gain/2·(1/d - 1/radius)² (onboard/law/anticollision.py)."""
+    if d >= safety.radius:
+        return 0.0
+    return safety.gain * (1.0 / d - 1.0 / safety.radius) / (d * d)
 
 
 def _positive(obj: Any, where: str, names: tuple[str, ...]) -> None:

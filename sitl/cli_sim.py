@@ -56,6 +56,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"vl-sitl sim: {e}", file=sys.stderr)
         return 2
     n = args.n or mission.team.n
+    if n != mission.team.n:  # the checks on the team's size (M | N, the layers), for the team that flies
+        try:
+            mission = load(args.mission, sysids=range(1, n + 1))
+        except MissionError as e:
+            print(f"vl-sitl sim: {e} (for -n {n}: sysids 1..{n})", file=sys.stderr)
+            return 2
     sysids = team_mission(mission, n).team.sysids
     for flag, items in (("--kill", args.kill), ("--join", args.join)):
         for sysid, _ in items:

@@ -10,7 +10,7 @@ import tomllib
 from typing import Any
 
 import pytest
-from support import PAPER
+from support import PAPER, ROOT
 
 from onboard.mission import MissionError, load, loads
 
@@ -269,6 +269,29 @@ FUZZED = [
     ({"team__name": "alpha\n"}, "team.name"),
     ({"team__name": "\u0665"}, "team.name"),  # an Arabic-Indic digit: not ASCII
     ({"team__name": "x" * 65}, "team.name"),
+    # an envelope no small fixed wing flies: 61 m/s is 220 km/h
+    ({"envelope__airspeed_max": 61.0}, "envelope.airspeed_max"),
+    ({"envelope__airspeed_min": 4.9}, "envelope.airspeed_min"),
+    # gains in 1/s and 1/s² asking a response faster than the course and the roll follow
+    ({"gains__K_r": 10.5}, "gains.K_r"),
+    ({"gains__K_rdot": 50.0}, "gains.K_rdot"),
+    ({"gains__K_vl_r": 100.0}, "gains.K_vl_r"),
+    ({"gains__K_vl_v": 30.0}, "gains.K_vl_v"),
+    # 1 m of altitude noise would count as vertical separation
+    ({"safety__vertical_margin": 1.0}, "safety.vertical_margin"),
+    # below V0 x 0.1 s = 1.5 m: the VL can pass WP1 between two ticks
+    ({"route__acceptance_radius": 1.0}, "route.acceptance_radius"),
+    # each point within 50 km of the origin, but 60 km (WP2 to WP3) and 50.8 km (WP0 to WP2) apart
+    ({"route__waypoints": [{"east": 500.0, "north": 300.0}, {"east": 40_000.0, "north": 0.0},
+                           {"east": -20_000.0, "north": 0.0}]}, "route.waypoints[2]"),
+    ({"waiting__wp0": {"east": -49_900.0, "north": 0.0}}, "waiting.wp0"),
+    # one layer: an M-pattern stacks N/M aircraft at one phase of the waiting circle
+    ({"altitudes__step": 0.0, "transitions__synchronise": False, "waiting__M": 1}, "waiting.M"),
+    ({"altitudes__step": 5.0, "transitions__synchronise": False, "team__sysids": [1, 2, 3, 4],
+      "waiting__M": 2}, "waiting.M"),
+    # one layer: 20 aircraft splayed on a 20 m circle are 6.3 m apart, less than the 8 m safety distance
+    ({"altitudes__step": 0.0, "transitions__synchronise": False, "team__sysids": list(range(1, 21)),
+      "waiting__R0": 20.0, "waiting__omega0": 0.6}, "waiting.R0"),
 ]
 
 
@@ -285,6 +308,13 @@ def test_refusals_name_the_value():
         variant(waiting__wp0={"lat": 0.0, "lon": 0.0}))
     assert "'alpha:1'" in refusal(variant(team__name="alpha:1"))
     assert "d0 = 1" in refusal(variant(altitudes__step=0.0, formation__d0=1.0))
+    assert "60.0 km from route.waypoints[1]" in refusal(variant(route__waypoints=[
+        {"east": 500.0, "north": 300.0}, {"east": 40_000.0, "north": 0.0}, {"east": -20_000.0, "north": 0.0}]))
+    assert "airspeed_max = 61: outside 5..60 m/s" in refusal(variant(envelope__airspeed_max=61.0))
+    assert "gains.K_r = 10.5: above 10" in refusal(variant(gains__K_r=10.5))
+    assert "N/M = 3" in refusal(variant(altitudes__step=0.0, transitions__synchronise=False, waiting__M=1))
+    assert "6.3 m apart" in refusal(variant(altitudes__step=0.0, transitions__synchronise=False,
+                                            team__sysids=list(range(1, 21)), waiting__R0=20.0, waiting__omega0=0.6))
 
 
 def test_the_limits_themselves_are_flyable():
@@ -297,11 +327,26 @@ def test_the_limits_themselves_are_flyable():
     assert loads(variant(route__waypoints=[{"east": 49_000.0, "north": 0.0}])).route.waypoints[0].east == 49_000.0
     assert loads(variant(gains__K_thetadot=1e4)).gains.K_thetadot == 1e4
     assert loads(variant(team__name="Team_2.b-3")).team.name == "Team_2.b-3"
+    assert loads(variant(envelope__airspeed_max=60.0)).envelope.airspeed_max == 60.0
+    assert loads(variant(envelope__airspeed_min=5.0)).envelope.airspeed_min == 5.0
+    m = loads(variant(gains__K_r=10.0, gains__K_rdot=10.0, gains__K_vl_r=10.0, gains__K_vl_v=10.0))
+    assert (m.gains.K_r, m.gains.K_rdot, m.gains.K_vl_r, m.gains.K_vl_v) == (10.0, 10.0, 10.0, 10.0)
+    assert loads(variant(safety__vertical_margin=2.0)).safety.vertical_margin == 2.0
+    assert loads(variant(route__acceptance_radius=1.6)).route.acceptance_radius == 1.6
+    # 49.9 km from WP0 to the farthest waypoint, inside the 50 km of the mission area
+    assert loads(variant(waiting__wp0={"east": -49_000.0, "north": 0.0})).waiting.wp0.east == -49_000.0
+    # one layer, the splay: 20 aircraft on a 30 m circle are 9.4 m apart (> 8 m; a warning, below 16)
+    m = loads(variant(altitudes__step=0.0, transitions__synchronise=False, team__sysids=list(range(1, 21)),
+                      waiting__R0=30.0, waiting__omega0=0.4))
+    assert 2 * m.waiting.R0 * math.sin(math.pi / m.team.n) == pytest.approx(9.39, abs=0.01)
+    # M-patterns stay legal where the layers separate the aircraft that share a phase
+    assert loads(variant(waiting__M=1)).waiting.M == 1
 
 
 def test_removed_key_is_refused_saying_it_was_removed():
     message = refusal(variant(peers__rate_hz=10.0))
-    assert "peers.rate_hz" in message and "removed" in message, message
+    assert "peers.rate_hz" in message and "no longer used" in message, message
+    assert "peers.rate_hz = 8.5" in refusal(variant(peers__rate_hz=8.5))  # the paper's rate, too
 
 
 def test_keys_kept_are_documented_as_used():
@@ -321,6 +366,9 @@ def test_keys_kept_are_documented_as_used():
     ({"gains__K_thetadot": 0.0}, "K_thetadot"),
     ({"envelope__airspeed_max": 16.0}, "V0"),
     ({"origin__lat": 0.0, "origin__lon": 0.0}, "origin = (0, 0)"),
+    ({"safety__gain": 1000.0}, "safety.gain = 1000"),  # 0.91 m/s² at 8 m, < 10 % of 9.8
+    ({"altitudes__step": 0.0, "transitions__synchronise": False, "team__sysids": list(range(1, 11)),
+      "waiting__R0": 20.0, "waiting__omega0": 0.6}, "12.4 m apart"),  # one layer, < 2 x 8 m
 ])
 def test_risky_legal_choices_are_accepted_with_a_warning(changes, words, caplog):
     with caplog.at_level("WARNING", logger="vlswarm.mission"):
@@ -328,7 +376,24 @@ def test_risky_legal_choices_are_accepted_with_a_warning(changes, words, caplog)
     assert words in caplog.text, caplog.text
 
 
-def test_the_example_loads_without_a_warning(caplog):
+EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
+
+
+def test_there_are_examples():
+    assert PAPER in EXAMPLES
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=[p.name for p in EXAMPLES])
+def test_every_example_loads_without_a_warning(path, caplog):
     with caplog.at_level("WARNING", logger="vlswarm.mission"):
-        load(PAPER)
+        m = load(path)
     assert caplog.text == ""
+    assert m.team.n >= 1 and len(m.route.waypoints) >= 1
+
+
+def test_a_refused_mission_logs_no_warning(caplog):
+    # The operator reads one line: the refusal, not the warnings of the keys before it.
+    with caplog.at_level("WARNING", logger="vlswarm.mission"):
+        message = refusal(variant(origin__lat=0.0, origin__lon=0.0, peers__timeout=10.0, gains__K_r=11.0))
+    assert "gains.K_r" in message
+    assert caplog.records == []

@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 import pytest
-from support import Gcs, free_base_port
+from support import PAPER, Gcs, free_base_port
 
 pytestmark = pytest.mark.integration
 
@@ -68,3 +68,29 @@ def test_port_in_use_is_a_clean_error() -> None:
                            text=True, timeout=30)
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_sim_refuses_a_bad_mission_in_one_line(tmp_path) -> None:
+    # The origin at (0, 0) alone is a warning; with it a 61 m/s envelope: one line, the refusal.
+    text = PAPER.read_text().replace("lat = 43.5637", "lat = 0.0").replace("lon = 1.4800", "lon = 0.0")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("airspeed_max = 22.0", "airspeed_max = 61.0"))
+    r = subprocess.run([*CMD, "sim", "--mission", str(bad), "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "envelope.airspeed_max = 61: outside 5..60 m/s" in lines[0], r.stderr
+    assert "bad.toml" in lines[0] and "Traceback" not in r.stderr + r.stdout
+    assert not (tmp_path / "out").exists()  # refused before anything was simulated
+
+
+def test_sim_checks_the_mission_for_the_team_of_n(tmp_path) -> None:
+    # waiting.M = 3 divides the file's team of 3, not the 4 of -n 4.
+    m = tmp_path / "m3.toml"
+    m.write_text(PAPER.read_text().replace("omega0 = 0.25 ", "M = 3\nomega0 = 0.25 "))
+    r = subprocess.run([*CMD, "sim", "--mission", str(m), "-n", "4", "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "waiting.M = 3: must be a divisor of N = 4" in lines[0] and "-n 4" in lines[0], r.stderr
+    assert "Traceback" not in r.stderr + r.stdout
