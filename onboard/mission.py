@@ -461,7 +461,7 @@ def _build(doc: dict[str, Any]) -> Mission:
     if acc <= 0:
         raise MissionError(f"route.acceptance_radius = {acc}: must be positive")
     _within(acc, "route.acceptance_radius", 0.0, 2000.0, "m")
-    if acc < V0 * TICK_S:
+    if acc < V0 * TICK_S * (1 - 1e-9):  # 15 x 0.1 is 1.5000000000000002: the bound itself is flyable
         raise MissionError(
             f"route.acceptance_radius = {acc:g}: below V0 x {TICK_S:g} s = {V0 * TICK_S:.1f} m, the virtual "
             "leader's travel in one tick: it can pass a waypoint between two ticks and circle it for ever"

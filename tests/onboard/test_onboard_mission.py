@@ -332,7 +332,7 @@ def test_the_limits_themselves_are_flyable():
     m = loads(variant(gains__K_r=10.0, gains__K_rdot=10.0, gains__K_vl_r=10.0, gains__K_vl_v=10.0))
     assert (m.gains.K_r, m.gains.K_rdot, m.gains.K_vl_r, m.gains.K_vl_v) == (10.0, 10.0, 10.0, 10.0)
     assert loads(variant(safety__vertical_margin=2.0)).safety.vertical_margin == 2.0
-    assert loads(variant(route__acceptance_radius=1.6)).route.acceptance_radius == 1.6
+    assert loads(variant(route__acceptance_radius=1.5)).route.acceptance_radius == 1.5  # V0 x 0.1 s
     # 49.9 km from WP0 to the farthest waypoint, inside the 50 km of the mission area
     assert loads(variant(waiting__wp0={"east": -49_000.0, "north": 0.0})).waiting.wp0.east == -49_000.0
     # one layer, the splay: 20 aircraft on a 30 m circle are 9.4 m apart (> 8 m; a warning, below 16)
