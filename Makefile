@@ -20,7 +20,7 @@ test: $(STAMP)
 # The edit-test loop, well under a minute: ruff, mypy and the unit tier (no process, no socket,
 # no whole-mission simulation): the law, the agent, the mission file, the protocol, the layering.
 UNIT := tests/test_layering.py tests/test_errors.py tests/onboard/law tests/onboard/agent tests/onboard/test_onboard_mission.py \
-	tests/protocol tests/onboard/adapters/test_peers_unit.py tests/gcs/test_gcs_swarmclock.py \
+	tests/protocol tests/onboard/adapters/test_peers_unit.py tests/onboard/adapters/test_onboard_telemetry.py tests/gcs/test_gcs_swarmclock.py \
 	tests/sitl/test_sitl_model.py tests/sitl/test_sitl_report_schema.py
 check: $(STAMP)
 	$(BIN)/ruff check .

@@ -19,6 +19,13 @@ from typing import Final
 #: - ``replay``: not newer than the last message accepted from the same sender and stream.
 REASONS: Final[tuple[str, ...]] = ("decode", "auth", "foreign", "future", "stale", "replay")
 
+#: The count the daemon adds to its Status next to the peer link's: fields of its autopilot's
+#: telemetry refused as impossible (NaN/inf, sentinels, beyond the airframe, jumps;
+#: onboard/adapters/telemetry.py). Not a codec reason: no CodecError carries it.
+TELEMETRY: Final[str] = "telemetry"
+#: What a Status's ``rejected`` counts, in its wire order.
+STATUS_REASONS: Final[tuple[str, ...]] = (*REASONS, TELEMETRY)
+
 
 class VlswarmError(Exception):
     """The root of every error vlswarm raises of its own (here because every package may import

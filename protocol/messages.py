@@ -99,7 +99,7 @@ _STATE = struct.Struct("<BBBBIQiiihhhHBHII")
 _COMMAND = struct.Struct("<BBBBBHIQi")
 _ACK = struct.Struct("<BBBBBBBHHIIQ")
 _EVENT = struct.Struct(f"<BBBBBHIQi{TEXT_SIZE}s")
-_STATUS = struct.Struct("<BBBBIQBBHHBH6HHhB")
+_STATUS = struct.Struct("<BBBBIQBBHHBH7HHhB")
 
 STATE_SIZE: Final[int] = _STATE.size + TAG_SIZE
 COMMAND_SIZE: Final[int] = _COMMAND.size + TAG_SIZE
@@ -385,8 +385,9 @@ class Status:
 
     What an operator's table needs and the 10 Hz state does not carry: the autopilot's mode
     (ArduPlane custom_mode), armed and link health, airspeed, the distance to the agent's slot
-    in the current pattern, and what the agent's peer link refused (``rejected``, in the order
-    of :data:`protocol.errors.REASONS`), saturating at 65535. ``clock_offset_ms`` is the
+    in the current pattern, and what the agent refused (``rejected``, in the order of
+    :data:`protocol.errors.STATUS_REASONS`: its peer link's refusals by reason, then the fields of
+    its autopilot's telemetry it refused), saturating at 65535. ``clock_offset_ms`` is the
     largest (in magnitude) of the clock offsets the agent estimated for its peers, peer's
     clock minus its own, saturating at +-32.767 s, and ``clock_peer`` the peer's sysid
     (0: none estimated).
@@ -402,7 +403,7 @@ class Status:
     slot_dm: int = STATUS_UNKNOWN
     peers: int = 0
     telemetry_age_ms: int = STATUS_UNKNOWN
-    rejected: tuple[int, int, int, int, int, int] = (0, 0, 0, 0, 0, 0)
+    rejected: tuple[int, int, int, int, int, int, int] = (0, 0, 0, 0, 0, 0, 0)
     nacks: int = 0
     clock_offset_ms: int = OFFSET_UNKNOWN
     clock_peer: int = 0
@@ -433,10 +434,10 @@ class Status:
         return None if self.clock_offset_ms == OFFSET_UNKNOWN else self.clock_offset_ms * 1e-3
 
     def rejected_by_reason(self) -> dict[str, int]:
-        """``rejected`` keyed by reason."""
-        from .errors import REASONS
+        """``rejected`` keyed by reason (:data:`protocol.errors.STATUS_REASONS`)."""
+        from .errors import STATUS_REASONS
 
-        return dict(zip(REASONS, self.rejected, strict=True))
+        return dict(zip(STATUS_REASONS, self.rejected, strict=True))
 
     @classmethod
     def from_si(
@@ -451,7 +452,7 @@ class Status:
         telemetry age, mode) and 0 elsewhere; +-inf is the field's bound. Health for the
         operator must get out even when what it reports is broken.
         """
-        from .errors import REASONS
+        from .errors import STATUS_REASONS
 
         u16 = (0, 0xFFFE)
         unknown = STATUS_UNKNOWN
@@ -464,7 +465,7 @@ class Status:
             slot_dm=unknown if slot_distance is None else _clamp(slot_distance * 10, u16, nan=unknown),
             peers=_clamp(peers, (0, 255), nan=0),
             telemetry_age_ms=unknown if telemetry_age is None else _clamp(telemetry_age * 1000, u16, nan=unknown),
-            rejected=tuple(_clamp(rejected.get(r, 0), (0, 0xFFFF), nan=0) for r in REASONS),  # type: ignore[arg-type]
+            rejected=tuple(_clamp(rejected.get(r, 0), (0, 0xFFFF), nan=0) for r in STATUS_REASONS),  # type: ignore[arg-type]
             nacks=_clamp(nacks, (0, 0xFFFF), nan=0),
             clock_offset_ms=OFFSET_UNKNOWN if clock_offset is None
             else _clamp(clock_offset * 1000, (-32767, 32767), nan=OFFSET_UNKNOWN),
@@ -548,7 +549,7 @@ def decode(data: bytes, key: KeyLike) -> Message:
         _check(sysid != 0, "sysid 0")
         _check(phase <= MAX_PHASE, f"phase {phase}")
         return Status(sysid, seq, time_ms, phase, mode, health, airspeed, slot, peers, age,
-                      tuple(rest[:6]), rest[6], rest[7], rest[8])  # fmt: skip
+                      tuple(rest[:7]), rest[7], rest[8], rest[9])  # fmt: skip
     # MsgType.EVENT (the size table admits no other type)
     _, _, sysid, code, phase, epoch, seq, time_ms, value, raw = _EVENT.unpack(body)
     _check(sysid != 0, "sysid 0")

@@ -1,4 +1,5 @@
-"""Fault injection for the stub vehicles: packet loss, link cut, vehicle lost, GPS glitch, GPS loss.
+"""Fault injection for the stub vehicles: packet loss, link cut, vehicle lost, GPS glitch, GPS loss,
+a bad value in a telemetry field, a jump of the autopilot's clock.
 
 A :class:`FaultPlan` is pure data plus a seeded random generator; the server consults it
 for every MAVLink packet (:meth:`FaultPlan.drop`) and applies scheduled events at the
@@ -42,6 +43,31 @@ class GpsLoss:
 
 
 @dataclass
+class BadValue:
+    """From ``start`` for ``duration`` s, every ``message`` (a MAVLink type name) ``sysid`` sends
+    carries ``value`` in ``field``: a faulty autopilot's NaN airspeed or INT32_MAX latitude. The
+    truth and the other fields are unchanged."""
+
+    sysid: int
+    message: str
+    field: str
+    value: float
+    start: float
+    duration: float = math.inf
+
+
+@dataclass
+class ClockJump:
+    """From ``start`` for ``duration`` s, ``sysid``'s SYSTEM_TIME (its UNIX time, not
+    ``time_boot_ms``) is ``step`` s off: a GPS time glitch or a wrong RTC set."""
+
+    sysid: int
+    start: float
+    step: float
+    duration: float = math.inf
+
+
+@dataclass
 class FaultPlan:
     """Faults per system id. ``loss`` is the probability (0..1) of dropping each MAVLink
     packet in either direction; ``cut_at`` is when a vehicle's link goes silent (TCP stays
@@ -54,6 +80,8 @@ class FaultPlan:
     kill_at: dict[int, float] = field(default_factory=dict)
     glitches: list[GpsGlitch] = field(default_factory=list)
     gps_losses: list[GpsLoss] = field(default_factory=list)
+    bad_values: list[BadValue] = field(default_factory=list)
+    clock_jumps: list[ClockJump] = field(default_factory=list)
     seed: int = 0
     dropped: dict[int, int] = field(default_factory=dict)  # packets dropped, per sysid
 
@@ -93,6 +121,19 @@ class FaultPlan:
             raise ValueError(f"GPS loss must end after it starts, got {at}..{until}")
         self.gps_losses.append(GpsLoss(sysid, at, math.inf if until is None else until - at))
 
+    def bad_value(self, sysid: int, message: str, fld: str, value: float, at: float = 0.0,
+                  until: float | None = None) -> None:
+        """``sysid`` sends ``value`` in ``message.fld`` from ``at`` (until ``until``); see :class:`BadValue`."""
+        if until is not None and until <= at:
+            raise ValueError(f"a bad value must end after it starts, got {at}..{until}")
+        self.bad_values.append(BadValue(sysid, message, fld, value, at, math.inf if until is None else until - at))
+
+    def clock_jump(self, sysid: int, step: float, at: float = 0.0, until: float | None = None) -> None:
+        """``sysid``'s SYSTEM_TIME ``step`` s off from ``at`` (until ``until``); see :class:`ClockJump`."""
+        if not math.isfinite(step) or (until is not None and until <= at):
+            raise ValueError(f"expected a finite step and an end after the start, got {step} at {at}..{until}")
+        self.clock_jumps.append(ClockJump(sysid, at, step, math.inf if until is None else until - at))
+
     # ---------------------------------------------------------------- queries
     def link_up(self, sysid: int, now: float) -> bool:
         """False while ``sysid``'s link is cut."""
@@ -129,6 +170,16 @@ class FaultPlan:
     def gps_lost(self, sysid: int, now: float) -> bool:
         """True while a :class:`GpsLoss` of ``sysid`` is active."""
         return any(g.sysid == sysid and g.start <= now < g.start + g.duration for g in self.gps_losses)
+
+
+    def bad_fields(self, sysid: int, message: str, now: float) -> list[tuple[str, float]]:
+        """The (field, value) pairs to put into ``sysid``'s ``message`` at ``now``."""
+        return [(b.field, b.value) for b in self.bad_values
+                if b.sysid == sysid and b.message == message and b.start <= now < b.start + b.duration]
+
+    def clock_step(self, sysid: int, now: float) -> float:
+        """Sum of the active clock jumps of ``sysid`` at ``now``, s."""
+        return sum(j.step for j in self.clock_jumps if j.sysid == sysid and j.start <= now < j.start + j.duration)
 
 
 def parse_loss(text: str) -> tuple[int, float]:

@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -115,6 +116,9 @@ class LinkStats:
     received_by_type: dict[str, int] = field(default_factory=dict)
     dropped_in_by_type: dict[str, int] = field(default_factory=dict)
     commands: dict[int, int] = field(default_factory=dict)  # COMMAND_LONG/_INT by MAV_CMD
+    # Commands and setpoints received with a NaN/inf parameter ("COMMAND_LONG 43000",
+    # "SET_ATTITUDE_TARGET"): what a companion must never send, counted before anything acts on it.
+    non_finite: dict[str, int] = field(default_factory=dict)
 
 
 class Client:
@@ -162,7 +166,8 @@ class VehicleServer:
 
     def unix_time_us(self, tm: Telemetry) -> int:
         """SYSTEM_TIME's time_unix_usec: the common clock, offset and scaled for this vehicle."""
-        return tm.time_unix_us + round((self.clock_offset_s + (self.clock_rate - 1.0) * tm.time_s) * 1e6)
+        off = self.clock_offset_s + self.swarm.faults.clock_step(self.sysid, tm.time_s)
+        return tm.time_unix_us + round((off + (self.clock_rate - 1.0) * tm.time_s) * 1e6)
 
     # ---------------------------------------------------------------- lifecycle
     async def start(self, host: str) -> None:
@@ -243,9 +248,22 @@ class VehicleServer:
             return False
         return target_component is None or target_component in (0, COMP_AUTOPILOT)
 
+    def _count_non_finite(self, what: str, values) -> None:
+        if not all(math.isfinite(x) for x in values):
+            self.stats.non_finite[what] = self.stats.non_finite.get(what, 0) + 1
+
     def _handle(self, client: Client, m, now: float) -> None:
         t = m.get_type()
         ap = self.ap
+        if t in ("COMMAND_LONG", "COMMAND_INT"):
+            self._count_non_finite(f"{t} {m.command}", (m.param1, m.param2, m.param3, m.param4,
+                                                        m.param5 if t == "COMMAND_LONG" else 0.0,
+                                                        m.param6 if t == "COMMAND_LONG" else 0.0,
+                                                        m.param7 if t == "COMMAND_LONG" else m.z))
+        elif t == "SET_ATTITUDE_TARGET":
+            self._count_non_finite(t, (*m.q, m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate, m.thrust))
+        elif t == "PARAM_SET":
+            self._count_non_finite(t, (m.param_value,))
         if t == "HEARTBEAT":
             ap.gcs_heartbeat(m.get_srcSystem(), now)
         elif t in ("RC_CHANNELS_OVERRIDE", "MANUAL_CONTROL"):
@@ -430,7 +448,11 @@ class VehicleServer:
 
     def build(self, msgid: int):
         """The message ``msgid`` as of now, or None if it cannot be sent yet."""
-        return BUILDERS[msgid](self, self.telemetry())
+        msg: Any = BUILDERS[msgid](self, self.telemetry())
+        if msg is not None:
+            for name, value in self.swarm.faults.bad_fields(self.sysid, msg.get_type(), self.ap.now):
+                setattr(msg, name, value)
+        return msg
 
     def service(self, now: float) -> None:
         """Send what is due on every client, and queued STATUSTEXTs."""

@@ -108,6 +108,12 @@ class AutopilotClock:
         self._rate = rate
         self._a = max(ti - rate * wi for wi, ti in s)
 
+    def reset(self) -> None:
+        """Forget the mapping: the autopilot's clock was re-based (a rate across the step is no rate)."""
+        self._samples.clear()
+        self._a = None
+        self._rate = 1.0
+
     def rate(self) -> float:
         return self._rate
 
@@ -322,21 +328,28 @@ class Daemon:
             log.info("autopilot: %s", msg.text)
         new_position = self.fusion.feed(msg, wall)
         if new_position:
-            self._last_tick_t = -math.inf if self.fusion.take_clock_rebase() is not None else self._last_tick_t
-            t = self.fusion.time()
-            self.clock.observe(wall, t)
-            return t - self._last_tick_t >= TICK_MIN
+            jump, step = self.fusion.take_clock_jump(), self.fusion.take_clock_rebase()
+            if jump is not None:
+                self._event(EventCode.WARNING, f"autopilot clock jumped {jump:+.0f} s")
+            if step is not None:
+                # The peers' clock follows the autopilot's re-based one; the loop is paced by
+                # steady_time, which the step does not move.
+                self.clock.reset()
+                self._event(EventCode.WARNING, f"clock re-based {step:+.0f} s")
+            self.clock.observe(wall, self.fusion.time())
+            return self.fusion.steady_time() - self._last_tick_t >= TICK_MIN
         return False
 
     def _tick(self, wall: float) -> bool:
         assert self.core is not None and self.peers is not None
         own = self.fusion.own_state()
-        now = own.t
+        now = own.t  # the autopilot's UNIX time: the peers' ages, our states' stamps, the logs
+        steady = self.fusion.steady_time()  # never jumps: the core's timers and our schedules
         if self._telemetry_lost:
             self._telemetry_lost = False
             self._event(EventCode.INFO, "telemetry back")
         peers = self._peer_states(now)
-        tick = self.core.step(now, own, peers, self._take_command())
+        tick = self.core.step(steady, own, peers, self._take_command())
         actions = list(tick.actions)
         if self._rtl_requested:
             self._rtl_requested = False
@@ -349,7 +362,7 @@ class Daemon:
             self._event(EventCode.WARNING, "position invalid: LOITER")
         for a in actions:
             self._send(a)
-        self._last_tick_t = now
+        self._last_tick_t = steady
         self.last_tick, self.last_own = tick, own
         self.stats.ticks += 1
         d = tick.decision
@@ -376,11 +389,11 @@ class Daemon:
             except OSError as e:  # a full disk degrades the log, never the flight
                 log.error("sysid %s: tick log stopped: %s", self.sysid, e)
                 self._tick_writer = None
-        if now - self._last_hb_t >= self.cfg.heartbeat_s:
-            self._last_hb_t, self._last_hb_wall = now, wall
+        if steady - self._last_hb_t >= self.cfg.heartbeat_s:
+            self._last_hb_t, self._last_hb_wall = steady, wall
             self.link.heartbeat()
-        if now - self._last_status_t >= self.cfg.status_s:
-            self._last_status_t, self._last_status_wall = now, wall
+        if steady - self._last_status_t >= self.cfg.status_s:
+            self._last_status_t, self._last_status_wall = steady, wall
             self._publish_status(wall)
         return True
 
@@ -467,7 +480,7 @@ class Daemon:
         self.peers.publish_status(
             mode=f.mode, health=health, airspeed=f.airspeed or 0.0, slot_distance=slot,
             peers=len(self.peers.view()), telemetry_age=None if f.last_rx_wall is None else wall - f.last_rx_wall,
-            nacks=self.stats.nacks,
+            nacks=self.stats.nacks, telemetry_rejected=sum(f.rejected.values()),
         )
 
     def _event(self, code: int, text: str) -> None:
@@ -516,6 +529,7 @@ class Daemon:
             "peers": self.peers.counters() if self.peers is not None else {},
             "rejected": self.peers.rejected() if self.peers is not None else {},
             "telemetry_rejected": dict(self.fusion.rejected), "commands_refused": dict(self.link.refused),
+            "clock_jumps": self.fusion.clock_jumps, "clock_rebases": self.fusion.clock_rebases,
             "streams": STREAMS,
         }
 

@@ -37,7 +37,7 @@ from typing import Any, Final
 
 from protocol import keyspace
 from protocol.epochs import supersedes
-from protocol.errors import REASONS, CodecError, KeyspaceError, LinkError
+from protocol.errors import REASONS, TELEMETRY, CodecError, KeyspaceError, LinkError
 from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
 from protocol.messages import (
     MAX_PHASE,
@@ -338,15 +338,18 @@ class PeerLink:
         ev = Event(self.config.sysid, code, phase, epoch, seq, self._now_ms(), value, text)
         self._put(self._pub_event, ev.encode(self._signer))
 
-    def publish_status(self, **fields: Any) -> Status:
+    def publish_status(self, *, telemetry_rejected: int = 0, **fields: Any) -> Status:
         """Sign and publish our health (:meth:`protocol.messages.Status.from_si` fields, less
-        sysid/seq/time_s/phase/rejected/clock_*, which the link fills in); return what was sent."""
+        sysid/seq/time_s/phase/rejected/clock_*, which the link fills in: ``rejected`` is its own
+        refusals and ``telemetry_rejected``, the autopilot's fields the daemon refused); return
+        what was sent."""
         with self._lock:
             self._seq = (self._seq + 1) & 0xFFFFFFFF
             seq, phase = self._seq, self._phase
         worst = max(self.clock_offsets().items(), key=lambda kv: abs(kv[1]), default=None)
         st = Status.from_si(
-            sysid=self.config.sysid, seq=seq, time_s=self._clock(), phase=phase, rejected=self.rejected(),
+            sysid=self.config.sysid, seq=seq, time_s=self._clock(), phase=phase,
+            rejected={**self.rejected(), TELEMETRY: telemetry_rejected},
             clock_offset=None if worst is None else worst[1], clock_peer=0 if worst is None else worst[0],
             **fields,
         )

@@ -24,8 +24,15 @@ A jump of the position or of the clock may also be true (an EKF reset, a GPS tim
 reboot of the autopilot): a new value is believed once a chain of samples has agreed with
 it for :data:`CONFIRM_S` (position) or :data:`CLOCK_CONFIRM_S` (SYSTEM_TIME) of the
 autopilot's time. Until then the old one is kept, so the time the fusion gives only moves
-forward, in step with ``time_boot_ms``; a confirmed clock re-base is counted and reported
-once by :meth:`TelemetryFusion.take_clock_rebase`.
+forward, in step with ``time_boot_ms``. A clock jump is counted (:attr:`clock_jumps`) and
+reported once by :meth:`TelemetryFusion.take_clock_jump` when first seen, and a confirmed
+re-base (:attr:`clock_rebases`) once by :meth:`TelemetryFusion.take_clock_rebase`.
+
+Two times come out. :meth:`TelemetryFusion.time` is the autopilot's UNIX time, re-based: what
+the peers judge our states' age by. :meth:`TelemetryFusion.steady_time` is the same without
+its re-bases, advancing with ``time_boot_ms`` alone: what the daemon paces its loop, heartbeats
+and status by, and what the core's timers run on (dwell times, command refreshes, take-off
+retries), which a day's jump forward and back left a day in the future.
 """
 
 from __future__ import annotations
@@ -55,7 +62,9 @@ ALT_RANGE = (-1000.0, 10000.0)  # m about the origin: outside, not an aircraft o
 CONFIRM_S = 1.0  # s of agreeing samples before a jumped position (or a rebooted clock) is believed
 HOLD_S = 1.0  # s: a velocity older than this is not held in place of a refused one
 CLOCK_TOL = 2.0  # s a SYSTEM_TIME may disagree with the time_boot_ms progress
-CLOCK_CONFIRM_S = 3.0  # s of agreeing SYSTEM_TIMEs before the clock is re-based
+# s of agreeing SYSTEM_TIMEs before the clock is re-based: SYSTEM_TIME comes at 1 Hz, so a
+# glitch of 4 s (5 samples at most, 4 s apart) is never believed.
+CLOCK_CONFIRM_S = 5.0
 CLOCK_SLEW = 0.05  # s the offset may move back per SYSTEM_TIME inside CLOCK_TOL
 MAX_SPEEDUP = 100.0  # the autopilot's clock runs at most this fast against the wall (SITL)
 REBOOT_BACK_MS = 2000  # time_boot_ms back by more than this: a reboot, not a reordered sample
@@ -133,13 +142,16 @@ class TelemetryFusion:
         self.received = 0
         self.ignored = 0
         self.rejected: dict[str, int] = {}  # field -> samples refused (see the module docstring)
-        self.clock_rebases = 0
+        self.clock_jumps = 0  # SYSTEM_TIMEs that disagreed with time_boot_ms: runs of them, each one jump
+        self.clock_rebases = 0  # of those, the ones that held for CLOCK_CONFIRM_S and were believed
+        self.clock_stepped = 0.0  # s, the sum of the re-bases' steps: time() - steady_time()
         self.position_rebases = 0
         self._last: _Sample | None = None  # the last accepted position sample
         self._candidate: list[_Sample] = []  # samples agreeing with each other, not with _last
         self._vel_boot_ms: int | None = None  # time_boot_ms of the last good velocity
         self._clock_candidate: list[tuple[float, float]] = []  # (boot s, unix - boot) disagreeing
         self._rebase_step: float | None = None
+        self._jump_step: float | None = None
 
     # ------------------------------------------------------------------ input
     def feed(self, msg: Any, wall: float) -> bool:
@@ -322,12 +334,24 @@ class TelemetryFusion:
         c = self._clock_candidate
         if c and (abs(offset - c[0][1]) > CLOCK_TOL or boot <= c[-1][0]):
             c.clear()
+        if not c:
+            self.clock_jumps += 1
+            self._jump_step = offset - self.unix_minus_boot
         c.append((boot, offset))
         if c[-1][0] - c[0][0] >= CLOCK_CONFIRM_S:
-            self._rebase_step = (self._rebase_step or 0.0) + offset - self.unix_minus_boot
+            step = offset - self.unix_minus_boot
+            self._rebase_step = (self._rebase_step or 0.0) + step
+            self.clock_stepped += step
             self.unix_minus_boot = offset
             self.clock_rebases += 1
             c.clear()
+
+    def take_clock_jump(self) -> float | None:
+        """The step (s) of the last clock jump seen since the last call, or None; reported once.
+
+        Seen, not believed: the time stays on the old clock until the jump has held."""
+        step, self._jump_step = self._jump_step, None
+        return step
 
     def take_clock_rebase(self) -> float | None:
         """The step (s) of the clock re-based since the last call, or None; reported once.
@@ -348,6 +372,10 @@ class TelemetryFusion:
         if self.position is None or self.unix_minus_boot is None:
             raise RuntimeError("no position or SYSTEM_TIME yet")
         return self.unix_minus_boot + self.position.time_boot_ms * 1e-3
+
+    def steady_time(self) -> float:
+        """:meth:`time` less every re-base of the autopilot's clock, s: it never jumps."""
+        return self.time() - self.clock_stepped
 
     def position_valid(self) -> bool:
         """ArduPlane reports lat/lon about 0 until its estimator has an origin (metres from

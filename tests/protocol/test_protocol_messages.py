@@ -43,7 +43,7 @@ EVENT = Event(
 )  # fmt: skip
 STATUS = Status(
     sysid=3, seq=126, time_ms=1_700_000_000_400, phase=1, mode=15, health=0b1011, airspeed_cms=1530,
-    slot_dm=42, peers=2, telemetry_age_ms=110, rejected=(1, 2, 3, 4, 5, 6), nacks=7,
+    slot_dm=42, peers=2, telemetry_age_ms=110, rejected=(1, 2, 3, 4, 5, 6, 8), nacks=7,
 )  # fmt: skip
 ALL = [STATE, COMMAND, ACK, EVENT, STATUS]
 
@@ -200,11 +200,12 @@ def test_fuzz_signed_garbage(mtype: int, data: st.DataObject) -> None:
 def test_status_from_si_clamps_and_keeps_unknowns() -> None:
     s = Status.from_si(
         sysid=2, seq=1, time_s=1.7e9, phase=4, mode=None, health=0, airspeed=-3.0, slot_distance=None,
-        peers=999, telemetry_age=120.0, rejected={"auth": 70_000, "replay": 3},
+        peers=999, telemetry_age=120.0, rejected={"auth": 70_000, "replay": 3, "telemetry": 12},
     )
     assert s.mode == 0xFF and s.slot_distance is None and s.airspeed == 0.0
     assert s.peers == 255 and s.telemetry_age == pytest.approx(65.534)
     assert s.rejected_by_reason()["auth"] == 0xFFFF and s.rejected_by_reason()["replay"] == 3
+    assert s.rejected_by_reason()["telemetry"] == 12 and s.rejected[-1] == 12  # the autopilot's, last
     assert decode(s.encode(KEY), KEY) == s
 
 

@@ -96,3 +96,30 @@ def test_truth_csv_is_10hz(tmp_path) -> None:
     ts = sorted({float(r["t"]) for r in rows})
     assert all(math.isclose(b - a, 0.1, abs_tol=1e-6) for a, b in itertools.pairwise(ts))
     assert {int(r["sysid"]) for r in rows} == {1, 2, 3}
+
+
+def test_bad_values_and_clock_jumps_reach_the_client_and_non_finite_commands_are_counted(
+        swarm_factory, gcs_factory) -> None:
+    faults = FaultPlan()
+    h = swarm_factory(1, faults=faults)
+    g = gcs_factory(h.swarm.base_port)
+    g.rate(74, 10)  # VFR_HUD
+    g.rate(2, 1)  # SYSTEM_TIME
+    s0 = g.wait_msg("SYSTEM_TIME", timeout=5)
+    t0 = h.swarm.now
+    h.call(lambda: (faults.bad_value(1, "VFR_HUD", "airspeed", math.nan, at=t0, until=t0 + 3.0),
+                    faults.clock_jump(1, 86_400.0, at=t0, until=t0 + 3.0)))
+    g.wait_msg("VFR_HUD", lambda m: math.isnan(m.airspeed), timeout=5)
+    jumped = g.wait_msg("SYSTEM_TIME", lambda m: m.time_boot_ms > s0.time_boot_ms, timeout=5)
+    offset = (jumped.time_unix_usec - s0.time_unix_usec) * 1e-6 - (jumped.time_boot_ms - s0.time_boot_ms) * 1e-3
+    assert offset == pytest.approx(86_400.0, abs=0.01)
+    g.wait_msg("VFR_HUD", lambda m: math.isfinite(m.airspeed), timeout=5)  # over after 3 s
+    # A NaN command and a NaN roll are counted as the stub receives them.
+    g.conn.mav.command_long_send(1, 1, 43000, 0, 0.0, math.nan, 0, 0, 0, 0, 0)
+    g.conn.mav.set_attitude_target_send(0, 1, 1, 128, [math.nan, 0, 0, 0], 0, 0, 0, 0)
+    g.conn.mav.command_long_send(1, 1, 43000, 0, 0.0, 15.0, 0, 0, 0, 0, 0)
+    wait_until(lambda: h.call(lambda: h.swarm.vehicle(1).stats.commands.get(43000, 0)) == 2, 5, "both commands")
+    assert h.call(lambda: dict(h.swarm.vehicle(1).stats.non_finite)) == {"COMMAND_LONG 43000": 1,
+                                                                        "SET_ATTITUDE_TARGET": 1}
+    with pytest.raises(ValueError, match="finite step"):
+        faults.clock_jump(1, math.inf)

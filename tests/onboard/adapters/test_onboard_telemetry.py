@@ -296,18 +296,52 @@ def test_system_time_jumps_are_ignored_until_confirmed_then_reported_once() -> N
         m = mav.MAVLink_system_time_message(int((UNIX0 + step + 10.2) * 1e6), 10_200)
         f.feed(_from(m), 10.2)
     assert f.rejected == {"system_time": 2} and f.take_clock_rebase() is None
+    assert f.clock_jumps == 2 and f.take_clock_jump() == pytest.approx(-3600.0) and f.take_clock_jump() is None
     assert fly(f, 10_200, 1, north=1.5) == [True] and f.time() == pytest.approx(t0 + 0.1)
-    # The GPS time really moved 100 s on: believed after CLOCK_CONFIRM_S (3 s) of agreement.
-    for k in range(5):
+    # The GPS time really moved 100 s on: believed after CLOCK_CONFIRM_S (5 s) of agreement.
+    for k in range(7):
         boot = 11_000 + 1000 * k
         f.feed(_from(mav.MAVLink_system_time_message(int((UNIX0 + 100.0 + boot / 1000) * 1e6), boot)), boot / 1000)
-        if k < 3:
+        if k < 5:
             assert f.clock_rebases == 0
-    assert f.clock_rebases == 1 and f.rejected == {"system_time": 6}
+    assert f.clock_rebases == 1 and f.rejected == {"system_time": 8} and f.clock_jumps == 3
+    assert f.take_clock_jump() == pytest.approx(100.0)  # seen at its first SYSTEM_TIME
     assert f.take_clock_rebase() == pytest.approx(100.0)
     assert f.take_clock_rebase() is None  # reported once
-    fly(f, 15_100, 1, north=76.5)
-    assert f.time() == pytest.approx(UNIX0 + 100.0 + 15.1)
+    fly(f, 17_100, 1, north=106.5)
+    assert f.time() == pytest.approx(UNIX0 + 100.0 + 17.1)
+    assert f.steady_time() == pytest.approx(UNIX0 + 17.1)  # the loop's clock never moved
+
+
+def test_a_day_long_clock_glitch_of_4_s_is_never_believed_one_of_8_s_is_then_undone() -> None:
+    """SYSTEM_TIME a day ahead for 4 s, then for 8 s (1 Hz, as the autopilot sends it): the
+    first is refused and counted; the second is believed after 5 s and undone 5 s after it ends.
+    The time the daemon paces its loop by (steady_time) moves in 0.1-s steps throughout."""
+    day = 86_400.0
+    f = flying_fusion(boot_ms=10_000)
+    glitches = [(12_000, 16_000), (30_000, 38_000)]  # [start, end) in time_boot_ms
+    steady, unix, steps = [], [], []
+    for i in range(1, 400):  # 40 s of positions at 10 Hz, SYSTEM_TIME every second
+        boot = 10_000 + 100 * i
+        if boot % 1000 == 0:
+            ahead = any(a <= boot < b for a, b in glitches)
+            us = int((UNIX0 + boot / 1000 + (day if ahead else 0.0)) * 1e6)
+            f.feed(_from(mav.MAVLink_system_time_message(us, boot)), boot / 1000)
+        assert fly(f, boot, 1, north=1.5 * i) == [True]
+        steady.append(f.steady_time())
+        unix.append(f.time())
+        step = f.take_clock_rebase()
+        if step is not None:
+            steps.append((boot, step))
+    assert min(b - a for a, b in itertools.pairwise(steady)) == pytest.approx(0.1, abs=1e-6)
+    assert max(b - a for a, b in itertools.pairwise(steady)) == pytest.approx(0.1, abs=1e-6)
+    # Refused: the 4 a day ahead, 6 of the 8 (the 6th re-bases), then 6 on time (the 6th re-bases back).
+    assert f.rejected == {"system_time": 4 + 6 + 6} and f.clock_jumps == 3 and f.clock_rebases == 2
+    assert [b for b, _ in steps] == [35_000, 43_000]  # 5 s after each jump was first seen
+    assert [s for _, s in steps] == [pytest.approx(day), pytest.approx(-day)]
+    ahead = [u - s for u, s in zip(unix, steady, strict=True) if u - s > 1.0]
+    assert len(ahead) == 80  # 8 s of the time a day ahead, from 35 s to 43 s
+    finite_state(f)
 
 
 def test_system_time_drift_is_slewed_never_stepped_back() -> None:
