@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -23,6 +24,8 @@ from protocol.errors import LinkError, ProtocolError, SwarmKeyError
 from protocol.keys import resolve_key
 from protocol.shared.cliargs import OneLineParser, positive, sysid
 from protocol.shared.zenoh_session import ZenohSettings, preflight
+
+log = logging.getLogger("vlswarm.onboard")
 
 
 def _url(text: str) -> str:
@@ -53,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(args: argparse.Namespace) -> int:
     """Check everything, then fly until SIGINT/SIGTERM."""
-    from onboard.adapters.daemon import Daemon, DaemonConfig, DaemonError
+    from onboard.adapters.daemon import EXIT_BOUND_S, Daemon, DaemonConfig, DaemonError
 
     prog = "vl-onboard"
     try:
@@ -97,12 +100,20 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
+        if stop.is_set():  # the operator insists: out now, the aircraft already asked to LOITER
+            log.error("second %s: exiting now", signal.Signals(signum).name)
+            _exit_now(130)
         stop.set()
+        _watchdog(EXIT_BOUND_S)
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    daemon = Daemon(cfg, stop)
     try:
-        return Daemon(cfg, stop).run()
+        code = daemon.run()
+        if daemon.hung:
+            _exit_now(code)
+        return code
     except DaemonError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1
@@ -112,7 +123,30 @@ def main(args: argparse.Namespace) -> int:
     except Exception as e:  # the daemon has logged it and left the aircraft in LOITER
         print(f"{prog}: stopped on an internal error ({type(e).__name__}: {e}); the aircraft was handed to "
               "LOITER; the log has the details", file=sys.stderr)
+        if daemon.hung:
+            _exit_now(3)
         return 3
+
+
+def _exit_now(code: int) -> None:
+    """End the process without waiting for threads (a hung Zenoh session's): logs flushed first."""
+    logging.shutdown()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _watchdog(seconds: float) -> None:
+    """From the stop on, the process ends within ``seconds`` whatever hangs (a log write on a
+    dead disk, a Zenoh session that never closes): an aircraft is never left with a process
+    that neither controls it nor lets its autopilot's failsafe see it gone."""
+
+    def bark() -> None:
+        log.error("still running %g s after the stop: exiting now", seconds)
+        _exit_now(4)
+
+    t = threading.Timer(seconds, bark)
+    t.daemon = True
+    t.start()
 
 
 def run(argv: list[str] | None = None) -> None:

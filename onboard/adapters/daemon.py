@@ -49,6 +49,13 @@ from protocol.shared.zenoh_session import ZenohSettings
 log = logging.getLogger("vlswarm.onboard")
 
 TICK_MIN = 0.09  # s of autopilot time: a faster position stream is not a faster loop
+# s (wall) without a tick after which no heartbeat goes to the autopilot: the controller is
+# not flying it, so its GCS failsafe (FS_LONG_TIMEOUT) must be free to take over.
+HEARTBEAT_TICK_S = 2.0
+CLOSE_S = 1.5  # s (wall) the Zenoh session is given to close
+# s (wall) from the stop (signal or failure) to the process's end whatever hangs: the 3 s of
+# LOITER's confirmation, the clean-up, and a margin.
+EXIT_BOUND_S = 6.0
 
 
 # The phase manager's events as published. Being left alone changes the law flown (alone, an
@@ -147,6 +154,28 @@ class Stats:
                 "max": float(a.max()), "n": int(a.size)}
 
 
+def _within(seconds: float, fn: Any) -> bool:
+    """Run ``fn`` in a daemon thread; False if it has not returned within ``seconds`` (it is
+    left behind: the process exits without joining it)."""
+    done = threading.Event()
+    errors: list[BaseException] = []
+
+    def call() -> None:
+        try:
+            fn()
+        except Exception as e:  # reported here, not lost in a thread nobody joins
+            errors.append(e)
+        finally:
+            done.set()
+
+    threading.Thread(target=call, name="vl-close", daemon=True).start()
+    if not done.wait(seconds):
+        return False
+    if errors:
+        log.error("closing: %s", errors[0])
+    return True
+
+
 class Daemon:
     """One agent's companion process. ``run()`` returns the exit status."""
 
@@ -164,6 +193,7 @@ class Daemon:
         self.last_tick: Tick | None = None
         self.last_own: OwnState | None = None
         self._last_tick_t = -math.inf
+        self._last_tick_wall = -math.inf
         self._last_hb_t = -math.inf
         self._last_hb_wall = -math.inf
         self._last_status_t = -math.inf
@@ -178,6 +208,7 @@ class Daemon:
         self._event_file: Any = None
         self._param_echo: dict[str, float] | None = None
         self._mode_requested: int | None = None
+        self.hung = False  # a clean-up step did not finish in time: the process must not wait on it
 
     # ------------------------------------------------------------------ start-up
     def _start(self) -> None:
@@ -362,7 +393,7 @@ class Daemon:
             self._event(EventCode.WARNING, "position invalid: LOITER")
         for a in actions:
             self._send(a)
-        self._last_tick_t = steady
+        self._last_tick_t, self._last_tick_wall = steady, wall
         self.last_tick, self.last_own = tick, own
         self.stats.ticks += 1
         d = tick.decision
@@ -404,10 +435,12 @@ class Daemon:
             self._telemetry_lost = True
             self.stats.telemetry_losses += 1
             self._event(EventCode.WARNING, "telemetry lost: not commanding")
-        if not self._telemetry_lost and wall - self._last_hb_wall >= 5.0:
+        ticking = wall - self._last_tick_wall <= HEARTBEAT_TICK_S
+        if not self._telemetry_lost and ticking and wall - self._last_hb_wall >= 5.0:
             # Normally heartbeats follow the autopilot's clock (in _tick); this is the fallback.
-            # Deaf, we stay silent: heartbeats would hold off the GCS failsafe of an aircraft we
-            # no longer control, leaving it on its last GUIDED overrides.
+            # Deaf, or not ticking (positions stopped while other messages flow), we stay
+            # silent: heartbeats would hold off the GCS failsafe of an aircraft we no longer
+            # control, leaving it on its last GUIDED overrides.
             self._last_hb_wall = wall
             self.link.heartbeat()
         if self._telemetry_lost and wall - self._last_status_wall >= 1.0:
@@ -547,6 +580,10 @@ class Daemon:
                     log.error("sysid %s: closing a log: %s", self.sysid, e)
         self._tick_file = self._event_file = self._tick_writer = None
         if self.peers is not None:
-            self.peers.close()
-            self.peers = None
+            peers, self.peers = self.peers, None
+            if not _within(CLOSE_S, peers.close):
+                # A hung Zenoh session must not keep an aircraft without a controller and a
+                # process that ignores SIGTERM: the caller exits without waiting for it.
+                self.hung = True
+                log.error("sysid %s: Zenoh did not close within %g s; exiting without it", self.sysid, CLOSE_S)
         self.link.close()

@@ -281,3 +281,66 @@ def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
         assert int(v.ap.mode) == PlaneMode.LOITER
     finally:
         h.stop()
+
+
+def test_a_hung_zenoh_session_does_not_hold_the_exit(tmp_path: Path) -> None:
+    """Stopped in flight with a Zenoh session that never closes: LOITER is confirmed and run()
+    returns within the LOITER window plus daemon.CLOSE_S, marking the daemon hung (vl-onboard
+    then exits without joining Zenoh's threads). Before, the process hung for minutes."""
+    import threading
+    import time
+
+    from onboard.adapters import daemon as dmod
+    from onboard.adapters.daemon import Daemon, DaemonConfig
+    from onboard.adapters.mavlink_link import LinkConfig
+    from protocol.shared.zenoh_session import ZenohSettings
+
+    base = free_ports(1)[0]
+    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP))
+    forever = threading.Event()
+    try:
+        conf = tmp_path / "zenoh.json5"
+        conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))
+        cfg = DaemonConfig(mission=load(MISSION), link=LinkConfig(f"tcp:127.0.0.1:{base}"),
+                           key=b"k" * 8 + bytes(range(24)), sysid=1, zenoh=ZenohSettings(config_file=str(conf)),
+                           log_dir=tmp_path / "logs")
+        stop = threading.Event()
+        d = Daemon(cfg, stop)
+        result: list[object] = []
+        th = threading.Thread(target=lambda: result.append(d.run()), daemon=True)
+        th.start()
+        v = h.swarm.vehicle(1)
+        wait_until(lambda: d.core is not None and d.core.manager.phase >= 1 and int(v.ap.mode) == PlaneMode.GUIDED,
+                   140 / SPEEDUP + 10, "GUIDED in phase 1",
+                   check=lambda: None if th.is_alive() else pytest.fail("daemon stopped"))
+        assert d.peers is not None
+        real_close = d.peers.close
+        d.peers.close = forever.wait  # type: ignore[method-assign]
+        t0 = time.monotonic()
+        stop.set()
+        th.join(3.0 + dmod.CLOSE_S + 2.0)
+        took = time.monotonic() - t0
+        assert not th.is_alive(), "run() did not return with Zenoh hung"
+        assert result == [0] and d.hung and took <= 3.0 + dmod.CLOSE_S + 1.0, took
+        assert int(v.ap.mode) == PlaneMode.LOITER
+    finally:
+        forever.set()
+        try:
+            real_close()
+        except Exception:  # the session may already be half-closed by the test's hang
+            pass
+        h.stop()
+
+
+def test_the_watchdog_ends_a_stuck_process() -> None:
+    """Once stopped, vl-onboard ends within EXIT_BOUND_S whatever hangs: a process whose main
+    thread blocks for good after the watchdog is armed exits with status 4 at the bound."""
+    import time
+
+    code = ("import threading; from onboard.adapters import cli; cli._watchdog(0.5); "
+            "threading.Event().wait()")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20, cwd=ROOT)
+    took = time.monotonic() - t0
+    assert r.returncode == 4 and "exiting now" in r.stderr, r.stderr
+    assert 0.5 <= took <= 5.0, took
