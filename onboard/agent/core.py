@@ -76,7 +76,10 @@ class AgentCore:
         actions: list[Action] = []
         takeoff_done = False
         if self.manager.phase == Phase.TAKEOFF:
-            acts, takeoff_done = self.sequencer.step(now, own)
+            timeout = m.peers.timeout
+            team_flying = any(p.phase >= Phase.WAIT and p.age <= timeout and p.sysid != self.sysid
+                              for p in peers)
+            acts, takeoff_done = self.sequencer.step(now, own, team_flying)
             actions.extend(acts)
         if own.mode != self._last_mode:
             self.budget.reset()  # a mode change clears ArduPlane's GUIDED overrides

@@ -23,6 +23,7 @@ class TakeoffState(StrEnum):
     TAKEOFF = "takeoff"  # asking TAKEOFF mode, then arming
     CLIMB = "climb"  # the autopilot climbs to TKOFF_ALT
     GOTO_WP0 = "goto_wp0"  # DO_REPOSITION to WP0 at the layer, then V0
+    REJOIN = "rejoin"  # restarted in flight with the team flying: GUIDED where it is, no WP0 leg
     DONE = "done"  # on WP0's circle: Phase 0 is over
 
 
@@ -44,19 +45,44 @@ class TakeoffSequencer:
     _repositioned: bool = False  # DO_REPOSITION to WP0 sent at least once
     _slowed: bool = False  # the airspeed is down to V0 after the full-throttle climb
     _level_since: float | None = None
+    _airborne_since: float | None = None
+    # s an aircraft found airborne at start-up waits for its team's states before it decides
+    # between rejoining them and flying to WP0.
+    rejoin_wait_s: float = 3.0
 
-    def step(self, now: float, own: OwnState) -> tuple[list[MavCommand], bool]:
-        """Commands to send now, and whether Phase 0 is over (the aircraft is at WP0)."""
+    def step(self, now: float, own: OwnState, team_flying: bool = False) -> tuple[list[MavCommand], bool]:
+        """Commands to send now, and whether Phase 0 is over (the aircraft is at WP0, or
+        rejoins a team already flying). ``team_flying``: a live peer is past Phase 0."""
         m = self.mission
         layer = m.altitude_of(self.sysid)
         if self.state == TakeoffState.WAIT_POSITION:
             if not own.position_valid:
                 return [], False
-            # Already airborne (a daemon restarted in flight): straight to WP0.
             airborne = own.armed and own.flying and own.pos[2] > 10.0
-            self.state = TakeoffState.GOTO_WP0 if airborne else TakeoffState.TAKEOFF
+            if airborne and not team_flying:
+                # Restarted in flight: the team's states may take a moment to arrive (Zenoh
+                # opens after the autopilot is heard); until then the aircraft flies on in
+                # whatever mode it was left (LOITER, RTL), then goes to WP0 if nobody is flying.
+                self._airborne_since = now if self._airborne_since is None else self._airborne_since
+                if now - self._airborne_since < self.rejoin_wait_s:
+                    return [], False
+            if airborne:
+                # A daemon restarted in flight: not through Phase 0 again. With the team flying
+                # it takes GUIDED where it is and the team's phase and epoch (the phase
+                # manager's agreement rule); the team then takes it back, or holds it on the
+                # waiting circle if it is far (onboard/agent/membership.py). Alone: to WP0.
+                self.state = TakeoffState.REJOIN if team_flying else TakeoffState.GOTO_WP0
+            else:
+                self.state = TakeoffState.TAKEOFF
         retry = now - self._last_try >= self.retry_s
         out: list[MavCommand] = []
+        if self.state == TakeoffState.REJOIN:
+            if own.mode == PlaneMode.GUIDED:
+                self.state = TakeoffState.DONE
+            elif retry:
+                self._last_try = now
+                out.append(set_mode(PlaneMode.GUIDED))
+            return out, self.state == TakeoffState.DONE
         if self.state == TakeoffState.TAKEOFF:
             if own.armed and own.mode == PlaneMode.TAKEOFF:
                 self.state = TakeoffState.CLIMB

@@ -12,6 +12,7 @@ side received) and from the daemon's events log; waits poll conditions, never sl
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -325,10 +326,8 @@ def test_a_hung_zenoh_session_does_not_hold_the_exit(tmp_path: Path) -> None:
         assert int(v.ap.mode) == PlaneMode.LOITER
     finally:
         forever.set()
-        try:
+        with contextlib.suppress(Exception):  # the session may be half-closed by the test's hang
             real_close()
-        except Exception:  # the session may already be half-closed by the test's hang
-            pass
         h.stop()
 
 
