@@ -372,6 +372,7 @@ class Health(IntFlag):
     POSITION = 4  # the autopilot reports a valid position
     COMMANDING = 8  # the daemon is sending GUIDED setpoints
     ALONE = 16  # every peer lost: flying as a team of one
+    DUPLICATE = 32  # another vl-onboard publishes this sysid (the later one stops commanding)
 
 
 STATUS_UNKNOWN: Final[int] = 0xFFFF  # ``slot_dm`` or ``telemetry_age_ms`` not known

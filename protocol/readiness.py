@@ -31,6 +31,8 @@ def not_ready_reason(phase: int, flags: int, mode: int | None = None, health: in
     ``mode`` and ``health`` are those of its last status, None when none was heard.
     """
     bits = condition_bits(flags)
+    if health is not None and Health(health) & Health.DUPLICATE:  # whatever the phase: shown first
+        return "DUPLICATE sysid: another vl-onboard publishes it"
     if phase == 0:
         return "phase 0: taking off"
     if phase >= 2:

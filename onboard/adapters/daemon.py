@@ -43,6 +43,7 @@ from onboard.agent.phases import CommandKind, EventKind, Flag, Kinematics, Opera
 from onboard.mission import Mission
 from protocol.ardupilot import MavCmd, MavResult, PlaneMode
 from protocol.errors import VlswarmError
+from protocol.keyspace import state_key
 from protocol.messages import CommandCode, EventCode, Health
 from protocol.shared.zenoh_session import ZenohSettings
 
@@ -56,6 +57,8 @@ CLOSE_S = 1.5  # s (wall) the Zenoh session is given to close
 # s (wall) from the stop (signal or failure) to the process's end whatever hangs: the 3 s of
 # LOITER's confirmation, the clean-up, and a margin.
 EXIT_BOUND_S = 6.0
+TWIN_LISTEN_S = 1.5  # s (wall) listening for a daemon already flying our sysid before taking control
+TWIN_COUNT = 3  # its states seen within 5 s: one stray capture is not a twin
 
 
 # The phase manager's events as published. Being left alone changes the law flown (alone, an
@@ -209,6 +212,9 @@ class Daemon:
         self._param_echo: dict[str, float] | None = None
         self._mode_requested: int | None = None
         self.hung = False  # a clean-up step did not finish in time: the process must not wait on it
+        self._passive = False  # another daemon flies our sysid: not a command, not a heartbeat more
+        self._twin_seen = False
+        self._twin_checked = -math.inf
 
     # ------------------------------------------------------------------ start-up
     def _start(self) -> None:
@@ -237,14 +243,6 @@ class Daemon:
             return self.fusion.ready
 
         self._wait(ready, deadline, "no position and SYSTEM_TIME from the autopilot")
-        if not self.fusion.flying():
-            # TKOFF_ALT is above home, which only a valid position tells (ArduPlane reports 0 before).
-            self._wait(lambda: self.fusion.position_valid() and self.fusion.home_amsl is not None, deadline,
-                       "no valid position and home (GPS fix, EKF origin, HOME_POSITION)")
-            home_amsl = self.fusion.home_amsl
-            assert home_amsl is not None
-            # TKOFF_ALT is above home; layers are above the origin.
-            self._set_takeoff_altitude(m.origin.alt + m.altitude_of(sysid) - home_amsl, deadline)
         self.core = AgentCore(m, sysid)
         self.peers = PeerLink(
             PeerLinkConfig(swarm=m.team.name, sysid=sysid, team=team_of(m.team.sysids), zenoh=cfg.zenoh,
@@ -253,6 +251,16 @@ class Daemon:
             cfg.key, clock=self.clock.now,
         )
         self.peers.open()
+        # Before anything that changes the aircraft: is another vl-onboard already flying it?
+        self._refuse_if_twin()
+        if not self.fusion.flying():
+            # TKOFF_ALT is above home, which only a valid position tells (ArduPlane reports 0 before).
+            self._wait(lambda: self.fusion.position_valid() and self.fusion.home_amsl is not None, deadline,
+                       "no valid position and home (GPS fix, EKF origin, HOME_POSITION)")
+            home_amsl = self.fusion.home_amsl
+            assert home_amsl is not None
+            # TKOFF_ALT is above home; layers are above the origin.
+            self._set_takeoff_altitude(m.origin.alt + m.altitude_of(sysid) - home_amsl, deadline)
         if cfg.log_dir is not None:
             cfg.log_dir.mkdir(parents=True, exist_ok=True)
             self._tick_file = (cfg.log_dir / f"ticks-{sysid}.csv").open("w", newline="")
@@ -260,6 +268,48 @@ class Daemon:
             self._tick_writer.writerow(TICK_COLUMNS)
             self._event_file = (cfg.log_dir / f"events-{sysid}.jsonl").open("w")
         self._event(EventCode.INFO, f"vl-onboard up, sysid {sysid}")
+
+    def _refuse_if_twin(self) -> None:
+        """Listen TWIN_LISTEN_S for states on our own sysid that we did not send: a daemon
+        started second onto a sysid already flown refuses before its first command."""
+        peers = self.peers
+        assert peers is not None
+        until = time.monotonic() + TWIN_LISTEN_S
+        self._wait(lambda: time.monotonic() >= until or peers.twin(count=TWIN_COUNT) is not None,
+                   until + 5.0, "listening for a twin")
+        if peers.twin(count=TWIN_COUNT) is not None:
+            self._passive = True
+            # Tell the twin, so that it reports the duplicate to the operator: a few of our own
+            # states (their low seqs are refused as replays by everyone else).
+            p = self.fusion.position
+            for _ in range(TWIN_COUNT + 1):
+                peers.publish_state(lat=p.lat if p else 0.0, lon=p.lon if p else 0.0, alt=p.alt if p else 0.0,
+                                    vn=0.0, ve=0.0, vd=0.0, phase=0, epoch=0,
+                                    time_s=self.fusion.time() if self.fusion.unix_minus_boot is not None else None)
+            raise DaemonError(
+                f"sysid {self.sysid} is already flown by another vl-onboard (its states are on "
+                f"{state_key(self.mission.team.name, self.sysid)}): not taking control")
+
+    def _check_twin(self, wall: float) -> None:
+        """In flight, once a second: another daemon publishing our sysid. The later one (the
+        lower seq: both count up from their start) stops commanding and exits without touching
+        the aircraft; the earlier one flies on and tells the operator (Health.DUPLICATE)."""
+        if self.peers is None or wall - self._twin_checked < 1.0:
+            return
+        self._twin_checked = wall
+        other = self.peers.twin(count=TWIN_COUNT)
+        if other is None or self._twin_seen:
+            return
+        self._twin_seen = True
+        ours = self.peers.seq
+        if other > ours:
+            self._passive = True
+            self._event(EventCode.WARNING, f"duplicate sysid {self.sysid}: another vl-onboard started earlier "
+                                           f"(seq {other} > ours {ours}): this one stops commanding")
+            self.stop.set()
+        else:
+            self._event(EventCode.WARNING, f"duplicate sysid {self.sysid}: another vl-onboard publishes it "
+                                           f"(seq {other} < ours {ours}): it must stop; flying on")
 
     def _set_takeoff_altitude(self, layer: float, deadline: float) -> None:
         """TKOFF_ALT = our layer: each aircraft climbs to its own altitude before it heads for WP0.
@@ -339,6 +389,9 @@ class Daemon:
                 self._close()
             except Exception as e:  # a full disk in the summary must not hide the first error
                 log.error("sysid %s: closing: %s", self.sysid, e)
+        if self._passive:
+            raise DaemonError(f"sysid {self.sysid}: another vl-onboard, started earlier, flies this aircraft: "
+                              "stopped commanding it")
         return 0
 
     def _handle(self, msg: Any, wall: float) -> bool:
@@ -430,6 +483,7 @@ class Daemon:
 
     def _housekeeping(self, wall: float) -> None:
         """What must happen even when telemetry stops: the telemetry failsafe, status to the operator."""
+        self._check_twin(wall)
         last = self.fusion.last_rx_wall
         if last is not None and wall - last > self.mission.autopilot.telemetry_timeout and not self._telemetry_lost:
             self._telemetry_lost = True
@@ -505,6 +559,8 @@ class Daemon:
             health |= Health.COMMANDING
         if self._alone:
             health |= Health.ALONE
+        if self._twin_seen:
+            health |= Health.DUPLICATE
         slot = None
         if tick is not None and own is not None and tick.decision.phase >= Phase.WAIT:
             d = tick.decision
@@ -534,8 +590,8 @@ class Daemon:
     def _shutdown(self) -> None:
         """SIGINT/SIGTERM: leave the aircraft in LOITER, not on a heading hold that flies on forever."""
         tick = self.last_tick
-        if tick is None or self.fusion.mode != PlaneMode.GUIDED:
-            return
+        if tick is None or self.fusion.mode != PlaneMode.GUIDED or self._passive:
+            return  # passive: the aircraft is another daemon's, LOITER would take it from it
         self._event(EventCode.WARNING, "daemon stopping: LOITER")
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline and self.fusion.mode != PlaneMode.LOITER:

@@ -49,6 +49,7 @@ from protocol.messages import (
     EventCode,
     OperatorCommand,
     Status,
+    decode,
 )
 from protocol.shared.zenoh_session import ZenohSettings, loopback_settings, open_session, undeclare_all
 from protocol.signing import KeyLike, as_signer
@@ -191,6 +192,11 @@ class PeerLink:
         self._decision: tuple[int, AckResult] = (-1, AckResult.ACCEPTED)  # last ack(): epoch, result
         self._phase = 0
         self._seq = 0
+        # Our states' recent seqs, and the authenticated, fresh states on our own sysid that we
+        # never sent: another vl-onboard with our sysid (monotonic time seen, its seq).
+        self._sent: dict[int, int] = {}  # seq -> time_ms of our recent states
+        self._sent_order: deque[int] = deque()
+        self._twins: deque[tuple[float, int]] = deque(maxlen=_MAX_QUEUED)
         self._last_log: dict[str, float] = {}
         self._given_session = session
         self._session: Any | None = None
@@ -327,6 +333,12 @@ class PeerLink:
             command=ep.command if command is None else command,
             flags=flags, team=team, heard=heard,
         )  # fmt: skip
+        with self._lock:
+            # (seq, stamp) tells ours from a twin's: both count their seqs up from 1.
+            self._sent[seq] = st.time_ms
+            self._sent_order.append(seq)
+            while len(self._sent_order) > _OWN_SEQS:
+                self._sent.pop(self._sent_order.popleft(), None)
         self._put(self._pub_state, st.encode(self._signer))
         return st
 
@@ -485,6 +497,9 @@ class PeerLink:
         now = self._clock()
         data = _payload(sample)
         key = str(sample.key_expr)
+        if _key_sysid(key) == self.config.sysid:
+            self._own_key_state(data, now, key)
+            return
         with self._lock:
             msg = self._accept(data, now, key)
             if msg is None:
@@ -502,6 +517,38 @@ class PeerLink:
                 self._epoch = EpochInfo(msg.epoch, CommandCode(msg.command), msg.sysid, "peer", now)
                 log.info("epoch %d (%s) adopted from peer %d", msg.epoch, self._epoch.command.name,
                          msg.sysid)  # fmt: skip
+
+    def _own_key_state(self, data: bytes | None, now: float, key: str) -> None:
+        """A state on our own sysid's key: never a peer (refused as foreign), but if it is
+        authenticated, fresh and of a seq we did not send, another daemon flies our sysid."""
+        with self._lock:
+            self._reject(CodecError("foreign", f"a state on our own sysid's key {key}"))
+            if data is None:
+                return
+            try:
+                msg = decode(data, self._signer)
+            except CodecError:
+                return  # counted as foreign above; a keyless sender proves nothing
+            fresh = abs(msg.time_ms - now * 1000) <= self.config.stale_s * 1000 + _TWIN_SLACK_MS
+            if isinstance(msg, AgentState) and msg.sysid == self.config.sysid and fresh \
+                    and self._sent.get(msg.seq) != msg.time_ms:
+                self._twins.append((time.monotonic(), msg.seq))
+
+    def twin(self, window_s: float = 5.0, count: int = 3) -> int | None:
+        """Another daemon publishing our sysid: the highest seq it sent within ``window_s``
+        (seen at least ``count`` times, so that one stray capture is not a twin); else None.
+
+        Seqs count up from the start, so the daemon with the lower seq is the later one."""
+        t = time.monotonic()
+        with self._lock:
+            seen = [q for w, q in self._twins if t - w <= window_s]
+        return max(seen) if len(seen) >= count else None
+
+    @property
+    def seq(self) -> int:
+        """The last seq this link sent (any message kind)."""
+        with self._lock:
+            return self._seq
 
     def _on_command(self, sample: Any) -> None:
         self._guard(self._handle_command, sample)
@@ -632,6 +679,13 @@ class PeerLink:
 
     def _now_ms(self) -> int:
         return round(self._clock() * 1000)
+
+
+_OWN_SEQS: Final = 512  # ~40 s of our states at 10 Hz with the other kinds between them
+# ms beyond the staleness limit a twin's stamp may be off ours: its autopilot is ours, but its
+# clock estimate is its own (2.2 s apart at 10x). A replay of our own recent states is told
+# by its (seq, stamp), which we keep for longer than that.
+_TWIN_SLACK_MS: Final = 10000
 
 
 def _payload(sample: Any) -> bytes | None:

@@ -21,6 +21,10 @@ READY = int(Flag.ON_CIRCLE | Flag.PATTERN | Flag.READY)
     (1, int(Flag.PATTERN | Flag.READY), None, None, "not on the circle"),
     (1, int(Flag.ON_CIRCLE | Flag.READY), None, None, "not in the splay pattern yet"),
     (1, int(Flag.ON_CIRCLE | Flag.PATTERN), None, None, "settling (criteria must hold for the dwell time)"),
+    # Two daemons publish one sysid: shown whatever the phase, before any other reason.
+    (1, READY, PlaneMode.GUIDED, int(Health.TELEMETRY | Health.DUPLICATE),
+     "DUPLICATE sysid: another vl-onboard publishes it"),
+    (3, READY, PlaneMode.GUIDED, int(Health.DUPLICATE), "DUPLICATE sysid: another vl-onboard publishes it"),
 ])  # fmt: skip
 def test_reasons(phase: int, flags: int, mode: int | None, health: int | None, reason: str) -> None:
     assert not_ready_reason(phase, flags, mode, health) == reason

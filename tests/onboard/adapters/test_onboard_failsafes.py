@@ -343,3 +343,50 @@ def test_the_watchdog_ends_a_stuck_process() -> None:
     took = time.monotonic() - t0
     assert r.returncode == 4 and "exiting now" in r.stderr, r.stderr
     assert 0.5 <= took <= 5.0, took
+
+
+def _second_daemon(f: Flight, tmp: Path, conf_connect: str) -> tuple[subprocess.Popen[str], Path]:
+    """Another vl-onboard for sysid 1 on the same aircraft, on the first one's Zenoh network."""
+    conf = tmp / "zenoh2.json5"
+    conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], [conf_connect]))
+    logs = tmp / "logs2"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION),
+         "--mavlink", f"tcp:127.0.0.1:{f.h.swarm.vehicle(1).port}", "--sysid", "1", "--key-file", str(f.key),
+         "--zenoh-config", str(conf), "--log-dir", str(logs)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    return proc, logs
+
+
+def test_a_second_daemon_on_a_sysid_already_flown_refuses_and_the_first_reports_it(flight: Flight,
+                                                                                   tmp_path: Path) -> None:
+    """Started while another vl-onboard flies sysid 1: it hears that one's states on its own
+    sysid and refuses in one line before sending a command; the first flies on and reports the
+    duplicate (its Status's Health.DUPLICATE, shown by vl-gcs status as not ready)."""
+    f = flight
+    f.in_phase_1()
+
+    def taking_control() -> tuple[int, ...]:
+        st = f.v.stats
+        return (st.received_by_type.get("PARAM_SET", 0),
+                *(st.commands.get(c, 0) for c in (MavCmd.DO_SET_MODE, MavCmd.COMPONENT_ARM_DISARM,
+                                                  MavCmd.DO_REPOSITION)))
+
+    before = f.call(taking_control)
+    second, _ = _second_daemon(f, tmp_path, f.endpoint)
+    try:
+        _, err = second.communicate(timeout=60)
+    finally:
+        if second.poll() is None:
+            second.kill()
+    assert second.returncode == 1, err
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("vl-onboard:")]
+    assert len(lines) == 1 and "already flown by another vl-onboard" in lines[0], err
+    assert "Traceback" not in err
+    f.alive()
+    assert f.mode() == PlaneMode.GUIDED  # the first still flies it
+    # Nothing the second sent changed the aircraft: no PARAM_SET, no mode, arming or reposition.
+    assert f.call(taking_control) == before
+    f.wait(lambda: any("duplicate sysid 1" in e for e in f.events()), 20, "the first daemon reports the twin")
