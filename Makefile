@@ -12,10 +12,16 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test,gcs]'
 	touch $(STAMP)
 
+# Two passes: what runs without a process or a socket (the lockstep simulations are most of
+# it: deterministic, CPU only) on every core; then the real processes one at a time, since at
+# 10x their timing wants the cores to themselves. Both run whatever the first gives.
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(JOBS) --dist loadfile -m "not integration and not arduplane"; a=$$?; \
+	$(BIN)/python -m pytest -q -m "integration or arduplane"; b=$$?; \
+	test $$a -eq 0 -a $$b -eq 0
+JOBS ?= 2
 
 # The edit-test loop, well under a minute: ruff, mypy and the unit tier (no process, no socket,
 # no whole-mission simulation): the law, the agent, the mission file, the protocol, the layering.
