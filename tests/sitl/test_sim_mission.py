@@ -57,9 +57,12 @@ def test_member_killed_in_phase3_rest_reform(mission):
     kill_at = t3 + 20.0
     rec = simulate(mission, SimConfig(n=3, seed=1, kills=((3, kill_at),)))
     assert rec.completed
+    # The lost member keeps its slot as a ghost for the hold-off (45 s; the phase waits), then
+    # the two re-form: under 2 m from 30 s after that drop (measured: under 1 m from 24 s).
+    dropped = max(h[0] for h in rec.membership()["1"])
+    assert kill_at + 40.0 <= dropped <= kill_at + 50.0
     times, pairs, _ = rec.formation_series(kill_at)
-    # With two left, the pair error is back under 2 m within 60 s and stays there while in formation.
-    settle = np.array([p.max() for p, t in zip(pairs, times, strict=True) if kill_at + 60 <= t <= kill_at + 90])
+    settle = np.array([p.max() for p, t in zip(pairs, times, strict=True) if dropped + 30 <= t <= dropped + 60])
     assert settle.size > 0 and np.percentile(settle, 95) <= 2.0
     last = rec.ticks[-1]
     assert last[21] == 2  # the survivors fly as a team of N = 2
