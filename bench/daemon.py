@@ -42,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 from protocol.ardupilot import MavCmd  # noqa: E402
 from protocol.keys import write_key_file  # noqa: E402
 from protocol.shared.zenoh_session import loopback_config_text  # noqa: E402
+from sitl.arduplane import failsafe_params  # noqa: E402
 from sitl.mavlink_server import MSG_GLOBAL_POSITION_INT, Swarm, VehicleServer, start_in_thread  # noqa: E402
 from sitl.ports import free_ports  # noqa: E402
 
@@ -82,7 +83,8 @@ def instrument(v: VehicleServer, out: list[float]) -> None:
 def run(n: int, speedup: float, seconds: float, tmp: Path) -> dict[str, Any]:
     base = free_ports(n, step=10)[0]
     # Settle 2 s rather than ArduPlane's ~20 s: the minute measured is mostly flight, not boot.
-    swarm = Swarm(n, base_port=base, speedup=speedup, settle_s=2.0, arm_delay_s=1.0)
+    # The GCS failsafe, as on any aircraft vl-onboard flies (it refuses to fly without).
+    swarm = Swarm(n, base_port=base, speedup=speedup, settle_s=2.0, arm_delay_s=1.0, params=failsafe_params(speedup))
     external: list[float] = []
     for v in swarm.vehicles:
         instrument(v, external)

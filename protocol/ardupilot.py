@@ -75,6 +75,44 @@ class ParamType(IntEnum):
     REAL32 = 9
 
 
+class FsGcsEnabl(IntEnum):
+    """ArduPlane's FS_GCS_ENABL (INT8; ArduPlane/defines.h ``gcs_failsafe``; default 0).
+
+    Not MAVLink's (pymavlink has no such enum): ArduPlane's own. HB_RSSI fires on lost
+    heartbeats as HEARTBEAT does, and also on a RADIO_STATUS remote RSSI gone silent; HB_AUTO
+    fires only in AUTO, so never while the daemon flies GUIDED (Plane::check_long_failsafe).
+    """
+
+    OFF = 0
+    HEARTBEAT = 1
+    HB_RSSI = 2
+    HB_AUTO = 3
+
+
+class FsLongActn(IntEnum):
+    """ArduPlane's FS_LONG_ACTN (INT8; ArduPlane/defines.h ``failsafe_action_long``; default 0).
+
+    In GUIDED (Plane::failsafe_long_on_event): CONTINUE does nothing (the aircraft flies its
+    last setpoint on), RTL and GLIDE change mode, PARACHUTE releases a parachute only where one
+    is built in and enabled (else nothing), AUTO flies the stored mission, AUTOLAND (4.6+)
+    lands or else RTLs.
+    """
+
+    CONTINUE = 0
+    RTL = 1
+    GLIDE = 2
+    PARACHUTE = 3
+    AUTO = 4
+    AUTOLAND = 5
+
+
+# The GCS failsafe as vlswarm asks it to be set on every aircraft: heartbeats from
+# MAV_GCS_SYSID (the daemon's) missing for FS_LONG_TIMEOUT s (ArduPlane's default, 5) -> RTL.
+# The daemon refuses to fly without it (onboard/agent/preflight.py); the demo, the tests and
+# the benches set these, as an operator would in the aircraft's parameters.
+GCS_FAILSAFE_PARAMS: dict[str, float] = {"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1, "FS_LONG_TIMEOUT": 5.0}
+
+
 class ModeFlag(IntFlag):
     """HEARTBEAT.base_mode bits read or set here (MAV_MODE_FLAG)."""
 

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from onboard.adapters.telemetry import NO_ORIGIN_DEG
+from onboard.agent.preflight import MAX_FS_TIMEOUT_S
+from protocol.ardupilot import GCS_FAILSAFE_PARAMS
 from protocol.errors import VlswarmError
 from sitl.truth import TruthRecorder
 
@@ -91,6 +93,28 @@ def default_parm(binary: Path) -> Path | None:
     """ArduPilot's own default parameters for the plane model, shipped beside the binary."""
     p = binary.parent / "plane.parm"
     return p if p.is_file() else None
+
+
+def failsafe_params(speedup: float = 1.0) -> dict[str, float]:
+    """The GCS failsafe vl-onboard requires (FS_GCS_ENABL 1, FS_LONG_ACTN 1, FS_LONG_TIMEOUT 5),
+    for a simulator at ``speedup``.
+
+    FS_LONG_TIMEOUT is in the autopilot's seconds, but what stalls a heartbeat (a busy
+    machine, a process scheduled out) is in wall seconds: 5 s at 10x is 0.5 s of wall, and
+    with the daemon alive the stub at 10x saw heartbeat gaps of 8.7 and 15.8 simulated seconds
+    on this 2-core machine at load 12, each an RTL. So the timeout keeps 5 s of wall time, up
+    to the 20 s vl-onboard accepts."""
+    return {**GCS_FAILSAFE_PARAMS,
+            "FS_LONG_TIMEOUT": min(GCS_FAILSAFE_PARAMS["FS_LONG_TIMEOUT"] * max(speedup, 1.0), MAX_FS_TIMEOUT_S)}
+
+
+def failsafe_parm(directory: Path, speedup: float = 1.0) -> Path:
+    """:func:`failsafe_params` as a parameter file, to load after plane.parm: what an operator
+    sets on every aircraft."""
+    directory.mkdir(parents=True, exist_ok=True)
+    p = directory / "failsafe.parm"
+    p.write_text("".join(f"{k} {v:g}\n" for k, v in failsafe_params(speedup).items()))
+    return p
 
 
 @dataclass(frozen=True)

@@ -48,15 +48,16 @@ GCS failsafe, as in ArduPlane's ``Plane::check_long_failsafe`` and
   resets ``failsafe.last_heartbeat_ms``), so with ``FS_GCS_ENABL`` set and no GCS yet it fires
   on the ground ("GCS Failsafe On: RTL", seen on ArduPlane SITL: RTL, still RTL once the
   heartbeats arrive);
-* ``FS_GCS_ENABL``: 0 off, 1 heartbeat, 2 RADIO_STATUS remote RSSI (never received by the
-  stub, so it never fires), 3 heartbeat but only in AUTO;
+* ``FS_GCS_ENABL``: 0 off, 1 heartbeat, 2 heartbeat or RADIO_STATUS remote RSSI (the stub
+  receives no RADIO_STATUS, so 2 acts as 1), 3 heartbeat but only in AUTO;
 * the timeout is ``FS_LONG_TIMEOUT`` (s, default 5). ArduPlane has no ``FS_GCS_TIMEOUT``
   (that name is Copter/Rover's), so the stub has none either: code that sets it would be
   silently ignored by a real ArduPlane too;
 * the action, ``FS_LONG_ACTN`` (0 continue, 1 RTL, 2 glide, 3 parachute): in GUIDED and
   AUTO only 1 (RTL) and 2 (FBWA glide) act -- with 0 ("continue") a GUIDED aircraft keeps
   its overrides and flies on; in MANUAL/FBWA/CIRCLE/LOITER anything but 2 or 3 means RTL;
-  TAKEOFF and RTL are left alone;
+  in TAKEOFF the same once the climb is over (ArduPlane's ``long_failsafe_pending``: the
+  initial climb is left alone); RTL is left alone;
 * when heartbeats resume the failsafe clears ("GCS Failsafe Off") but the mode is *not*
   restored.
 """
@@ -228,6 +229,7 @@ class Autopilot:
         self._gps_noise = (0.0, 0.0, 0.0)
         self._next_gps_epoch = boot_time
         self.statustext: deque[tuple[int, str]] = deque(maxlen=64)  # (MAV_SEVERITY, text)
+        self.modes: deque[tuple[float, int]] = deque(maxlen=256)  # (time, mode) of each change: for tests
         # Navigation targets.
         self._target_ne = (st.north, st.east)
         self._target_alt = st.alt
@@ -379,6 +381,7 @@ class Autopilot:
         elif m in (PlaneMode.MANUAL, PlaneMode.FBWA):
             self._target_alt = st.alt
         self.text(6, f"Flight mode {m.name}")
+        self.modes.append((self.now, int(m)))
 
     # ------------------------------------------------------------------ commands
     def handle_command(self, command: int, params: tuple[float, ...], *, is_int: bool,
@@ -622,21 +625,23 @@ class Autopilot:
 
     def _check_failsafe(self) -> None:
         enabl = int(self.params["FS_GCS_ENABL"])
-        if self.failsafe or self._gcs_last_seen is None or enabl not in (1, 3):
+        if self.failsafe or self._gcs_last_seen is None or enabl not in (1, 2, 3):
             return
         if enabl == 3 and self.mode != PlaneMode.AUTO:
             return
         if self.now - self._gcs_last_seen <= self.params["FS_LONG_TIMEOUT"]:
             return
+        action = int(self.params["FS_LONG_ACTN"])
+        if self.mode == PlaneMode.TAKEOFF and not self._takeoff_done and action not in (2, 3):
+            return  # pending: checked again each step until the climb is over
         self.failsafe = True
         self.text(4, "GCS Failsafe On")
-        action = int(self.params["FS_LONG_ACTN"])
         if self.mode in (PlaneMode.GUIDED, PlaneMode.AUTO):
             if action == 1:
                 self._enter(PlaneMode.RTL)
             elif action == 2:
                 self._enter(PlaneMode.FBWA)
-        elif self.mode in (PlaneMode.MANUAL, PlaneMode.FBWA, PlaneMode.CIRCLE, PlaneMode.LOITER):
+        elif self.mode in (PlaneMode.MANUAL, PlaneMode.FBWA, PlaneMode.CIRCLE, PlaneMode.LOITER, PlaneMode.TAKEOFF):
             if action == 2:
                 if self.mode != PlaneMode.FBWA:
                     self._enter(PlaneMode.FBWA)

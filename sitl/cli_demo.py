@@ -42,6 +42,8 @@ from sitl.arduplane import (
     default_parm,
     die_with_parent,
     ensure_isolated,
+    failsafe_params,
+    failsafe_parm,
     find_binary,
 )
 from sitl.cli_vehicles import _count, _port, _positive
@@ -172,6 +174,8 @@ class Demo:
                    "--base-port", str(a.base_port), "--home",
                    f"{home[0]:.7f},{home[1]:.7f},{mission.origin.alt}",
                    "--spacing", "40", "--unix-epoch", str(epoch), "--truth", str(self.out / "truth.csv")]
+            # The GCS failsafe, as on any aircraft vl-onboard flies (it refuses to fly without).
+            veh += [a for k, v in failsafe_params(self.speedup).items() for a in ("--param", f"{k}={v:g}")]
             if a.wind:
                 veh += ["--wind", a.wind]
             if a.gps_noise:
@@ -218,8 +222,10 @@ class Demo:
             lat, lon, _ = mission.origin.to_geodetic(w.east - 40.0 * (n - 1) / 2 + 40.0 * i, w.north - 250.0, 0.0)
             homes.append((lat, lon, mission.origin.alt))
         parm = default_parm(binary)
+        # plane.parm, then the GCS failsafe vl-onboard requires (ArduPlane's defaults leave it off).
+        defaults = ((parm,) if parm else ()) + (failsafe_parm(self.out / "arduplane", self.speedup),)
         self.fleet = Fleet(FleetConfig(binary, tuple(homes), self.out / "arduplane", speedup=self.speedup,
-                                       start_time=epoch, defaults=(parm,) if parm else ()))
+                                       start_time=epoch, defaults=defaults))
         self.fleet.start()
         return TruthTap(n, self.fleet, TruthRecorder()).start()
 

@@ -71,6 +71,23 @@ def _sysid_value(what: str, positive: bool = False):
     return parse
 
 
+def _param(text: str) -> tuple[str, float]:
+    """``NAME=VALUE``: one of the stub's ArduPlane parameters (sitl.autopilot.PARAM_DEFAULTS)."""
+    from sitl.autopilot import PARAM_ALIASES, PARAM_DEFAULTS
+
+    name, sep, tail = text.partition("=")
+    name = name.strip().upper()
+    try:
+        v = float(tail)
+    except ValueError:
+        v = math.nan
+    if not sep or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    if name not in PARAM_DEFAULTS and name not in PARAM_ALIASES:
+        raise argparse.ArgumentTypeError(f"{name}: not a parameter of the stub ({', '.join(PARAM_DEFAULTS)})")
+    return name, v
+
+
 def _wrap(fn):
     """Turn ValueError of a parser into an argparse error naming the value."""
     def t(text: str):
@@ -120,6 +137,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="SYSID=S", help="SYSID's SYSTEM_TIME is S seconds off the common clock")
     p.add_argument("--clock-rate", type=_sysid_value("RATE", positive=True), action="append", default=[],
                    metavar="SYSID=R", help="SYSID's SYSTEM_TIME runs R times the common clock (1.01: 1 %% fast)")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="set an ArduPlane parameter on every vehicle at boot, as ArduPlane's --defaults "
+                        "(e.g. FS_GCS_ENABL=1: vl-onboard refuses to fly without the GCS failsafe)")
     p.add_argument("--duration", type=_positive, metavar="S",
                    help="stop after S simulated seconds (default: run until interrupted)")
     p.add_argument("-v", "--verbose", action="store_true", help="log rejected input")
@@ -153,7 +173,7 @@ def main(args: argparse.Namespace) -> int:
                   wind=args.wind, gps_sigma=args.gps_noise, seed=args.seed,
                   spacing_m=args.spacing, faults=faults, truth=truth, settle_s=args.settle,
                   unix_epoch=args.unix_epoch, clock_offsets=dict(args.clock_offset),
-                  clock_rates=dict(args.clock_rate))
+                  clock_rates=dict(args.clock_rate), params=dict(args.param))
     try:
         code = asyncio.run(_serve(swarm, args.duration))
     except OSError as e:

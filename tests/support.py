@@ -23,6 +23,7 @@ import zenoh
 from pymavlink import mavutil
 
 from protocol.ardupilot import MavCmd, PlaneMode
+from sitl.arduplane import failsafe_params
 
 T = TypeVar("T")
 
@@ -66,6 +67,10 @@ class FakeSample:
 
 
 SPEEDUP = 10.0  # simulated seconds per wall second in the integration tests
+# The GCS failsafe as an operator sets it on every aircraft vl-onboard flies (it refuses to fly
+# without), FS_LONG_TIMEOUT at 20 s for the 10x (sitl.arduplane.failsafe_params): every stub a
+# daemon flies in these tests is given it, unless the test is about its absence.
+FAILSAFE: dict[str, float] = failsafe_params(SPEEDUP)
 
 
 def free_base_port(n: int) -> int:

@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", default=None, metavar="D", help="tick log, events, MAVLink tlog and summary")
     p.add_argument("--gcs-sysid", type=sysid, default=255,
                    help="source sysid of our MAVLink (the autopilot's MAV_GCS_SYSID, for its GCS failsafe)")
+    p.add_argument("--allow-no-failsafe", action="store_true",
+                   help="fly even if the autopilot's GCS failsafe would not act when vl-onboard dies "
+                        "(FS_GCS_ENABL 0, FS_LONG_ACTN 0, ...): loud warnings instead of a refusal")
     p.add_argument("--connect-timeout", type=positive, default=60.0, metavar="S",
                    help="give up if the autopilot is not heard within S seconds")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -53,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(args: argparse.Namespace) -> int:
     """Check everything, then fly until SIGINT/SIGTERM."""
-    from onboard.adapters.daemon import Daemon, DaemonConfig, DaemonError
+    from onboard.adapters.daemon import Daemon, DaemonConfig, DaemonError, PreflightError
 
     prog = "vl-onboard"
     try:
@@ -93,6 +96,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = DaemonConfig(
         mission=mission, link=LinkConfig(args.mavlink, source_system=args.gcs_sysid, tlog=tlog), key=key,
         sysid=args.sysid, zenoh=zenoh, log_dir=log_dir, connect_timeout=args.connect_timeout,
+        allow_no_failsafe=args.allow_no_failsafe,
     )
     stop = threading.Event()
 
@@ -103,6 +107,9 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         return Daemon(cfg, stop).run()
+    except PreflightError as e:  # the aircraft's parameters: the operator's to fix, like bad input
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
     except DaemonError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1

@@ -16,6 +16,8 @@ Failsafes that are the daemon's (the phase manager handles lost peers and N):
 * SIGINT/SIGTERM -> LOITER if we were flying it, then a clean exit;
 * our own heartbeat to the autopilot, from MAV_GCS_SYSID: if this process dies, ArduPlane's
   GCS failsafe (FS_GCS_ENABL, FS_LONG_TIMEOUT, FS_LONG_ACTN = 1) brings the aircraft home.
+  Those parameters are read at start-up, before anything that changes the aircraft, and a
+  failsafe that would not act refuses the start (:mod:`onboard.agent.preflight`).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from onboard.adapters.mavlink_link import STREAMS, LinkConfig, MavlinkLink
 from onboard.adapters.peers import PeerLink, PeerLinkConfig, team_of
 from onboard.adapters.telemetry import TelemetryFusion
 from onboard.adapters.ticklog import TICK_COLUMNS, tick_row
+from onboard.agent import preflight
 from onboard.agent.core import AgentCore, Tick
 from onboard.agent.interface import Action, AttitudeTarget, OwnState, set_mode
 from onboard.agent.phases import CommandKind, EventKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
@@ -60,6 +63,13 @@ class DaemonError(VlswarmError):
     """The daemon cannot start (no autopilot, wrong sysid, ...); the message says why."""
 
 
+class PreflightError(DaemonError):
+    """The autopilot's parameters would leave a fly-away (or contradict the mission): not started."""
+
+
+PARAM_READ_S = 10.0  # s (wall) to read the preflight parameters, within connect_timeout
+
+
 @dataclass(frozen=True)
 class DaemonConfig:
     mission: Mission
@@ -71,6 +81,7 @@ class DaemonConfig:
     connect_timeout: float = 60.0  # s (wall) to connect, hear a heartbeat and a position
     heartbeat_s: float = 1.0  # our heartbeat to the autopilot, s of its time
     status_s: float = 1.0  # our Status to the operator, s of the autopilot's time
+    allow_no_failsafe: bool = False  # fly although the autopilot's GCS failsafe would not act (loud warnings)
 
 
 class AutopilotClock:
@@ -178,6 +189,7 @@ class Daemon:
         self._event_file: Any = None
         self._param_echo: dict[str, float] | None = None
         self._mode_requested: int | None = None
+        self._preflight: preflight.Verdict | None = None
 
     # ------------------------------------------------------------------ start-up
     def _start(self) -> None:
@@ -194,6 +206,15 @@ class Daemon:
         if sysid not in m.team.sysids:
             raise DaemonError(f"autopilot sysid {sysid} is not in the mission's team.sysids {list(m.team.sysids)}")
         self.sysid = sysid
+        # Before anything that changes the aircraft (stream requests, PARAM_SET, mode, arming):
+        # would the autopilot's own failsafe save it if this process died?
+        params = self.link.read_params(sysid, preflight.PREFLIGHT_PARAMS,
+                                       min(deadline, time.monotonic() + PARAM_READ_S),
+                                       on_message=lambda msg: self.fusion.feed(msg, time.monotonic()))
+        self._preflight = preflight.check(params, m, cfg.link.source_system, cfg.allow_no_failsafe)
+        if self._preflight.refusal is not None:
+            raise PreflightError(f"autopilot sysid {sysid}: {self._preflight.refusal}")
+        log.info("sysid %d: %s", sysid, self._preflight.summary)
         self.link.heartbeat()
         self.link.request_streams(sysid)
         asked = time.monotonic()
@@ -229,6 +250,8 @@ class Daemon:
             self._tick_writer.writerow(TICK_COLUMNS)
             self._event_file = (cfg.log_dir / f"events-{sysid}.jsonl").open("w")
         self._event(EventCode.INFO, f"vl-onboard up, sysid {sysid}")
+        for w in self._preflight.warnings:
+            self._event(EventCode.WARNING, w)
 
     def _set_takeoff_altitude(self, layer: float, deadline: float) -> None:
         """TKOFF_ALT = our layer: each aircraft climbs to its own altitude before it heads for WP0.

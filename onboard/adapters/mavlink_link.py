@@ -13,6 +13,7 @@ import math
 import os
 import re
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -218,6 +219,43 @@ class MavlinkLink:
             self.conn.mav.param_set_send, target, COMP_AUTOPILOT, name.encode(), float(value),
             ParamType.REAL32,
         )
+
+    def read_params(self, target: int, names: Sequence[str], deadline: float,
+                    on_message: Callable[[Any], object] | None = None, resend_s: float = 1.0,
+                    heartbeat_s: float | None = 1.0) -> dict[str, float]:
+        """PARAM_REQUEST_READ each of ``names`` (by name) until all are answered or ``deadline``.
+
+        Returns the values answered by ``target`` (PARAM_VALUE carries every type as a float);
+        a name missing from the result was not answered: ArduPilot says nothing about a name
+        it does not have, so only the deadline ends the wait for one. Unanswered names are asked
+        again every ``resend_s`` s (a request or its answer lost on a radio link). Every other
+        message goes to ``on_message``; a heartbeat goes out every ``heartbeat_s`` s so that
+        the autopilot's GCS failsafe, if it is on, does not fire while we read (None: none).
+        """
+        assert self.conn is not None
+        got: dict[str, float] = {}
+        asked = last_hb = -math.inf
+        while True:
+            now = time.monotonic()
+            missing = [n for n in names if n not in got]
+            if not missing or now >= deadline:
+                return got
+            if now - asked >= resend_s:
+                asked = now
+                for n in missing:
+                    self._guard(self.conn.mav.param_request_read_send, target, COMP_AUTOPILOT, n.encode(), -1)
+            if heartbeat_s is not None and now - last_hb >= heartbeat_s:
+                last_hb = now
+                self.heartbeat()
+            msg = self.recv(min(0.2, max(deadline - now, 0.0)))
+            if msg is None:
+                continue
+            if msg.get_type() == "PARAM_VALUE" and msg.get_srcSystem() == target:
+                pid = msg.param_id.decode(errors="replace") if isinstance(msg.param_id, bytes) else msg.param_id
+                if pid in names:
+                    got[pid] = float(msg.param_value)
+            elif on_message is not None:
+                on_message(msg)
 
     def request_streams(self, target: int, streams: dict[str, float] = STREAMS) -> None:
         """SET_MESSAGE_INTERVAL for every stream the loop needs."""

@@ -49,6 +49,9 @@ def test_vehicles_process_serves_and_writes_truth(tmp_path) -> None:
     (["--gps-glitch", "1@3"], "--gps-glitch"),
     (["--base-port", "70000"], "--base-port"),
     (["-n", "100", "--base-port", "65000"], "--base-port"),
+    (["--param", "NO_SUCH_PARAM=1"], "--param"),
+    (["--param", "FS_GCS_ENABL"], "--param"),
+    (["--param", "FS_LONG_TIMEOUT=nan"], "--param"),
 ])
 def test_flag_errors_are_one_line(args: list[str], flag: str) -> None:
     r = subprocess.run([*CMD, "vehicles", *args], capture_output=True, text=True, timeout=30)
@@ -56,6 +59,30 @@ def test_flag_errors_are_one_line(args: list[str], flag: str) -> None:
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and flag in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_param_sets_the_failsafe_as_arduplane_types_it() -> None:
+    """`--param` is the stub's --defaults: the daemon reads FS_GCS_ENABL = 1 (INT8), as on ArduPlane."""
+    from pymavlink import mavutil
+
+    base = free_base_port(1)
+    p = subprocess.Popen([*CMD, "vehicles", "--base-port", str(base), "--speedup", "10", "--param", "FS_GCS_ENABL=1",
+                          "--param", "fs_long_timeout=7.5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "1 vehicles" in p.stdout.readline()
+        g = Gcs(base)
+        got = {}
+        for name in ("FS_GCS_ENABL", "FS_LONG_TIMEOUT", "FS_LONG_ACTN"):
+            g.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+            m = g.wait_msg("PARAM_VALUE", lambda m, n=name: m.param_id == n, timeout=10)
+            got[name] = (m.param_value, m.param_type)
+        g.close()
+    finally:
+        p.terminate()
+        p.communicate(timeout=10)
+    M = mavutil.mavlink
+    assert got == {"FS_GCS_ENABL": (1.0, M.MAV_PARAM_TYPE_INT8), "FS_LONG_TIMEOUT": (7.5, M.MAV_PARAM_TYPE_REAL32),
+                   "FS_LONG_ACTN": (0.0, M.MAV_PARAM_TYPE_INT8)}
 
 
 def test_port_in_use_is_a_clean_error() -> None:

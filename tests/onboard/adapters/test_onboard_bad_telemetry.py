@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from support import PAPER, ROOT, Gcs, wait_until
+from support import FAILSAFE, PAPER, ROOT, Gcs, wait_until
 
 from protocol import keyspace
 from protocol.ardupilot import MavCmd, PlaneMode
@@ -52,7 +52,8 @@ class Flight:
         self.tmp = tmp
         self.faults = FaultPlan()
         self.port = free_ports(1)[0]
-        self.h: SwarmThread = start_in_thread(Swarm(1, base_port=self.port, speedup=SPEEDUP, faults=self.faults))
+        self.h: SwarmThread = start_in_thread(Swarm(1, base_port=self.port, speedup=SPEEDUP, faults=self.faults,
+                                                    params=FAILSAFE))
         self.v = self.h.swarm.vehicle(1)
         key = tmp / "swarm.key"
         write_key_file(key)

@@ -302,3 +302,24 @@ def test_no_autopilot_gives_up_at_the_connect_timeout(tmp_path: Path, key_file: 
     waited = time.monotonic() - t0 - startup
     assert_refused(r, 1, "cannot connect", f"127.0.0.1:{port}")
     assert timeout - 0.5 <= waited <= timeout + 1.0, f"gave up after {waited:.2f} s (+{startup:.2f} s start-up)"
+
+
+def test_an_autopilot_without_the_gcs_failsafe_is_refused_before_anything_changes_it(
+        stub: SwarmThread, key_file: Path) -> None:
+    """ArduPlane's defaults (FS_GCS_ENABL 0, the stub's too): a dead daemon would be a fly-away.
+
+    The daemon reads the parameters and stops: status 2, one line naming FS_GCS_ENABL and what
+    to set, and the stub got nothing but heartbeats and the parameter reads from it."""
+    v = stub.swarm.vehicle(2)
+    assert stub.call(lambda: v.ap.get_param("FS_GCS_ENABL")) == 0.0
+    before = stub.call(lambda: dict(v.stats.received_by_type))
+    r = run_daemon(["--mission", str(MISSION), "--mavlink", url(stub, 2), "--key-file", str(key_file),
+                    "--connect-timeout", "20"])
+    assert_refused(r, 2, "FS_GCS_ENABL = 0", "set FS_GCS_ENABL = 1", "--allow-no-failsafe")
+    wait_until(lambda: stub.call(lambda: len(v.clients)) == 0, 5, "the daemon's connection closed")
+    after = stub.call(lambda: dict(v.stats.received_by_type))
+    got = {t: n - before.get(t, 0) for t, n in after.items() if n != before.get(t, 0)}
+    assert set(got) <= {"HEARTBEAT", "PARAM_REQUEST_READ"}, got  # no PARAM_SET, COMMAND_*, SET_MODE
+    assert got.get("PARAM_REQUEST_READ", 0) >= 7  # each of the preflight parameters asked
+    assert stub.call(lambda: (v.ap.armed, int(v.ap.mode), v.ap.get_param("TKOFF_ALT"))) == (
+        False, PlaneMode.MANUAL, 50.0)

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support import PAPER, ROOT, wait_until
+from support import FAILSAFE, PAPER, ROOT, wait_until
 
 from gcs.cli import render
 from gcs.view import SwarmView
@@ -38,7 +38,7 @@ class Pair:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
         base = free_ports(2, step=10)[0]
-        self.swarm = Swarm(2, base_port=base, speedup=SPEEDUP, clock_offsets={2: OFFSET})
+        self.swarm = Swarm(2, base_port=base, speedup=SPEEDUP, clock_offsets={2: OFFSET}, params=FAILSAFE)
         self.thread = start_in_thread(self.swarm)
         key_file = tmp / "swarm.key"
         write_key_file(key_file)

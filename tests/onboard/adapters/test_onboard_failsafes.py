@@ -4,7 +4,9 @@ A daemon alone in its team flies phase 1 by itself (circling the beacon as a tea
 each test starts from the same place: the aircraft in GUIDED, the daemon in phase 1. Then:
 SIGTERM (the daemon parks it in LOITER), SIGKILL (the autopilot's own GCS failsafe, fed until
 then by the daemon's heartbeats, brings it home), the telemetry link cut (the daemon stops
-talking, then resumes), the GPS fix lost (the daemon hands over to LOITER).
+talking, then resumes), the GPS fix lost (the daemon hands over to LOITER). The stub has the
+GCS failsafe set as the README asks (FAILSAFE); the tests of its absence fly with
+``--allow-no-failsafe``, the only way the daemon flies without it.
 
 Everything is read from the stub (its autopilot's mode and failsafe state, what its MAVLink
 side received) and from the daemon's events log; waits poll conditions, never sleep blind.
@@ -21,7 +23,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from support import PAPER, ROOT, wait_until
+from support import FAILSAFE, PAPER, ROOT, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd, PlaneMode
@@ -38,18 +40,20 @@ SPEEDUP = 10.0
 GUIDED_CHANGE = (MavCmd.GUIDED_CHANGE_SPEED, MavCmd.GUIDED_CHANGE_ALTITUDE, MavCmd.GUIDED_CHANGE_HEADING)
 # ArduPlane's GCS failsafe as the README has operators set it: heartbeats from MAV_GCS_SYSID
 # (the daemon's --gcs-sysid, 255) feed it; FS_LONG_TIMEOUT s without one -> FS_LONG_ACTN 1, RTL.
-FAILSAFE_PARAMS = {"FS_GCS_ENABL": 1, "FS_LONG_ACTN": 1, "FS_LONG_TIMEOUT": 5.0, "MAV_GCS_SYSID": 255}
+FAILSAFE_PARAMS = {**FAILSAFE, "MAV_GCS_SYSID": 255}
+# ArduPlane's factory defaults: the GCS failsafe off.
+NO_FAILSAFE = {"FS_GCS_ENABL": 0, "FS_LONG_ACTN": 0, "FS_LONG_TIMEOUT": 5.0}
 
 
 class Flight:
     """One stub vehicle (sysid 1) and one daemon flying it."""
 
-    def __init__(self, tmp: Path, params: dict[str, float] | None = None) -> None:
+    def __init__(self, tmp: Path, params: dict[str, float] = FAILSAFE_PARAMS, *extra: str) -> None:
         self.tmp = tmp
         self.faults = FaultPlan()
         base = free_ports(1)[0]
         self.h: SwarmThread = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, faults=self.faults,
-                                                    params=params or {}))
+                                                    params=params))
         self.v = self.h.swarm.vehicle(1)
         key = tmp / "swarm.key"
         write_key_file(key)
@@ -62,7 +66,7 @@ class Flight:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION),
              "--mavlink", f"tcp:127.0.0.1:{base}", "--sysid", "1", "--key-file", str(key),
-             "--zenoh-config", str(conf), "--log-dir", str(self.logs)],
+             "--zenoh-config", str(conf), "--log-dir", str(self.logs), *extra],
             stdout=self.out.open("w"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
 
@@ -96,8 +100,12 @@ class Flight:
 
     def in_phase_1(self) -> None:
         # Take-off (settle, arm, climb) and the leg to WP0 take about 45 simulated seconds.
-        self.wait(lambda: self.mode() == PlaneMode.GUIDED and "phase 0 -> 1: at WP0" in self.events(), 120,
-                  "GUIDED in phase 1")
+        try:
+            self.wait(lambda: self.mode() == PlaneMode.GUIDED and "phase 0 -> 1: at WP0" in self.events(), 120,
+                      "GUIDED in phase 1")
+        except pytest.fail.Exception:
+            modes = self.call(lambda: [(round(t, 1), PlaneMode(m).name) for t, m in self.v.ap.modes])
+            pytest.fail(f"not GUIDED in phase 1 at t = {self.now:.0f} s: modes {modes}, events {self.events()}")
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -116,8 +124,9 @@ def flight(tmp_path: Path) -> Iterator[Flight]:
 
 
 @pytest.fixture
-def flight_with_gcs_failsafe(tmp_path: Path) -> Iterator[Flight]:
-    f = Flight(tmp_path, params=FAILSAFE_PARAMS)
+def flight_without_gcs_failsafe(tmp_path: Path) -> Iterator[Flight]:
+    """ArduPlane's defaults, flown only because the operator said --allow-no-failsafe."""
+    f = Flight(tmp_path, NO_FAILSAFE, "--allow-no-failsafe")
     try:
         yield f
     finally:
@@ -126,16 +135,35 @@ def flight_with_gcs_failsafe(tmp_path: Path) -> Iterator[Flight]:
 
 def test_sigterm_leaves_the_aircraft_in_loiter(flight: Flight) -> None:
     flight.in_phase_1()
+    t_term = flight.now
     flight.proc.send_signal(signal.SIGTERM)
     assert flight.proc.wait(timeout=5) == 0, flight.out.read_text()[-2000:]
-    assert flight.mode() == PlaneMode.LOITER
+    ap = flight.v.ap
+    modes, last_hb = flight.call(lambda: ([(t, m) for t, m in ap.modes if t >= t_term], ap._gcs_last_seen))
+    assert modes and modes[0][1] == PlaneMode.LOITER, modes  # the daemon's LOITER, confirmed before it exits
     assert "daemon stopping: LOITER" in flight.events()
+    # Its heartbeats stopped with it: FS_LONG_TIMEOUT later the GCS failsafe takes LOITER to RTL,
+    # as ArduPlane does. Nothing else changes the mode.
+    timeout = FAILSAFE_PARAMS["FS_LONG_TIMEOUT"]
+    flight.wait(lambda: flight.mode() == PlaneMode.RTL, timeout + 2.0, "RTL from the GCS failsafe", daemon=False)
+    modes = flight.call(lambda: [(t, m) for t, m in ap.modes if t >= t_term])
+    assert [m for _, m in modes] == [PlaneMode.LOITER, PlaneMode.RTL], modes
+    assert ap.failsafe and timeout <= modes[1][0] - last_hb <= timeout + 1.0
     summary = json.loads((flight.logs / "daemon-1.json").read_text())
     assert summary["ticks"] > 100 and summary["phases"][-1][0] == 1
 
 
-def test_sigkill_brings_the_aircraft_home_through_the_gcs_failsafe(flight_with_gcs_failsafe: Flight) -> None:
-    f = flight_with_gcs_failsafe
+def home_distance(f: Flight) -> float:
+    """Horizontal distance of the aircraft (its truth) from the stub's home, m."""
+    o = load(MISSION).origin
+    (lat, lon, alt), home = f.call(lambda: (f.v.ap.truth(), f.v.ap.home))
+    e, n, _ = o.to_enu(lat, lon, alt)
+    he, hn, _ = o.to_enu(*home)
+    return float(((e - he) ** 2 + (n - hn) ** 2) ** 0.5)
+
+
+def test_sigkill_brings_the_aircraft_home_through_the_gcs_failsafe(flight: Flight) -> None:
+    f = flight
     ap = f.v.ap
     timeout = FAILSAFE_PARAMS["FS_LONG_TIMEOUT"]
     f.in_phase_1()
@@ -151,16 +179,31 @@ def test_sigkill_brings_the_aircraft_home_through_the_gcs_failsafe(flight_with_g
     f.proc.kill()  # no clean-up, no LOITER: only the autopilot can save the aircraft now
     f.proc.wait(5)
     t_kill = f.now
-    f.wait(lambda: f.mode() == PlaneMode.RTL, timeout + 2.0, "RTL from the GCS failsafe", daemon=False)
+    d_kill = home_distance(f)
+    far = [d_kill]
+
+    def rtl() -> bool:
+        far.append(home_distance(f))
+        return f.mode() == PlaneMode.RTL
+
+    f.wait(rtl, timeout + 2.0, "RTL from the GCS failsafe", daemon=False)
     t_rtl, last_hb = f.call(lambda: (f.h.swarm.now, ap._gcs_last_seen))
     assert ap.failsafe
     assert last_hb >= t_kill - 1.5  # the daemon heartbeated until it died...
     assert timeout <= t_rtl - last_hb <= timeout + 1.0  # ...and its silence, FS_LONG_TIMEOUT of it, is the trigger
     assert t_rtl - t_kill <= timeout + 1.0
+    # Not a fly-away: RTL circles home. A fly-away at 15 m/s would be 1.6 km out 110 s after the kill.
+    f.wait(lambda: far.append(home_distance(f)) is None and f.now >= t_rtl + 90.0, 90.0, "90 s of RTL",
+           daemon=False)
+    d = home_distance(f)
+    print(f"RTL {t_rtl - t_kill:.1f} s after the kill; from home: {d_kill:.0f} m at the kill, at most "
+          f"{max(far):.0f} m, {d:.0f} m 90 s after RTL")
+    assert f.mode() == PlaneMode.RTL
+    assert max(far) <= d_kill + 150.0 and d <= 150.0, (d_kill, max(far), d)
 
 
-def test_telemetry_lost_then_back(flight: Flight) -> None:
-    f = flight
+def test_telemetry_lost_then_back(flight_without_gcs_failsafe: Flight) -> None:
+    f = flight_without_gcs_failsafe
     f.in_phase_1()
     stats = f.v.stats
     f.call(lambda: f.faults.cut_link(1, at=f.h.swarm.now))
@@ -220,11 +263,12 @@ def test_gcs_abort_rtl_reaches_the_autopilot(flight: Flight) -> None:
     assert f.mode() == PlaneMode.RTL and f.guided_commands() == cmds
 
 
-def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(flight: Flight) -> None:
+def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(
+        flight_without_gcs_failsafe: Flight) -> None:
     """The GCS failsafe off (ArduPlane's default): the forced roll lapses 3 s after the daemon
     dies, and GUIDED goes back to loitering its guided point, WP0 at the aircraft's layer.
     With the heading hold the daemon used before, the aircraft flew straight on (2.1 -> 4.5 km)."""
-    f = flight
+    f = flight_without_gcs_failsafe
     f.in_phase_1()
     f.proc.kill()
     f.proc.wait(5)
@@ -239,6 +283,17 @@ def test_sigkill_without_the_gcs_failsafe_leaves_the_aircraft_circling_wp0(fligh
     assert d <= w.R0 + 25.0, f"{d:.0f} m from WP0 90 s after the daemon died"
 
 
+def test_the_override_flies_without_the_gcs_failsafe_and_says_so_loudly(
+        flight_without_gcs_failsafe: Flight) -> None:
+    """--allow-no-failsafe: the refusal (test_onboard_cli) becomes a warning event, and it flies."""
+    f = flight_without_gcs_failsafe
+    f.wait(lambda: f.mode() == PlaneMode.GUIDED and f.guided_commands() > 0, 120, "GUIDED setpoints")
+    unsafe = [e for e in f.events() if e.startswith("UNSAFE: ")]
+    assert len(unsafe) == 2, f.events()  # FS_GCS_ENABL 0 and FS_LONG_ACTN 0, each named
+    assert unsafe[0].startswith("UNSAFE: FS_GCS_ENABL = 0") and "--allow-no-failsafe" in unsafe[0]
+    assert unsafe[1].startswith("UNSAFE: FS_LONG_ACTN = 0")
+
+
 def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
     """Any exception in the loop: LOITER is commanded and confirmed, then the error propagates
     (vl-onboard prints one line and exits 3). In-process, so that the fault can be injected."""
@@ -249,7 +304,7 @@ def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
     from protocol.shared.zenoh_session import ZenohSettings
 
     base = free_ports(1)[0]
-    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP))
+    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, params=FAILSAFE))
     try:
         conf = tmp_path / "zenoh.json5"
         conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import PAPER, ROOT, wait_until
+from support import FAILSAFE, PAPER, ROOT, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd
@@ -46,7 +46,7 @@ class Team:
         self.mission = load(MISSION)
         base = free_ports(N, step=10)[0]
         self.truth = TruthRecorder()
-        self.swarm = Swarm(N, base_port=base, speedup=SPEEDUP, truth=self.truth)
+        self.swarm = Swarm(N, base_port=base, speedup=SPEEDUP, truth=self.truth, params=FAILSAFE)
         self.thread = start_in_thread(self.swarm)
         self.key_file = tmp / "swarm.key"
         write_key_file(self.key_file)

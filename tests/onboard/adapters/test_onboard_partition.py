@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import wait_until
+from support import FAILSAFE, wait_until
 
 from onboard.mission import load
 from protocol.commander import Commander
@@ -57,7 +57,7 @@ class Team:
         self.mission = load(MISSION)
         base = free_ports(N, step=10)[0]
         self.truth = TruthRecorder()
-        self.swarm = Swarm(N, base_port=base, speedup=SPEEDUP, truth=self.truth)
+        self.swarm = Swarm(N, base_port=base, speedup=SPEEDUP, truth=self.truth, params=FAILSAFE)
         self.thread = start_in_thread(self.swarm)
         key_file = tmp / "swarm.key"
         write_key_file(key_file)
