@@ -57,6 +57,11 @@ def test_paper_mission_on_arduplane(tmp_path: Path, speedup: float) -> None:
         d = json.loads((tmp_path / "run" / "logs" / f"daemon-{k}.json").read_text())
         assert d["ticks"] > 0
         assert sum(d["command_nacks"].values()) <= 30, d["command_nacks"]
+        events = (tmp_path / "run" / "logs" / f"events-{k}.jsonl").read_text()
+        assert "UNSAFE" not in events  # the GCS failsafe was found set: no override needed
+    # Set as an operator would, in a parameter file after plane.parm (FS_LONG_TIMEOUT 5 s at 1x).
+    parm = (tmp_path / "run" / "arduplane" / "failsafe.parm").read_text().split()
+    assert parm[:4] == ["FS_GCS_ENABL", "1", "FS_LONG_ACTN", "1"] and parm[4] == "FS_LONG_TIMEOUT", parm
     if not rep["completed"] and "4" not in tr:
         # Before the velocity filter (docs/design.md: ArduPlane's sideslip in rolls rang with the
         # laws' velocity feedback) 5 runs in 10 stayed in Phase 3; since, none in 10. Should it come

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import FAILSAFE, wait_until
+from support import FAILSAFE, PAPER, ROOT, wait_until
 
 from onboard.mission import load
 from protocol.commander import Commander
@@ -36,8 +36,7 @@ from sitl.truth import TruthRecorder
 
 pytestmark = pytest.mark.integration
 
-ROOT = Path(__file__).resolve().parents[2]
-MISSION = ROOT / "examples" / "paper.toml"
+MISSION = PAPER
 SPEEDUP = 10.0
 N = 3
 CUT_S = 30.0  # simulated
@@ -73,7 +72,7 @@ class Team:
             conf = tmp / f"zenoh-{sysid}.json5"
             conf.write_text(_config([ep[sysid - 1]], connect[sysid]))
             self.procs[sysid] = subprocess.Popen(
-                [sys.executable, "-m", "onboard.cli", "--mission", str(MISSION), "--mavlink",
+                [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION), "--mavlink",
                  f"tcp:127.0.0.1:{base + 10 * (sysid - 1)}", "--sysid", str(sysid), "--key-file", str(key_file),
                  "--zenoh-config", str(conf), "--log-dir", str(tmp / "logs")],
                 stdout=(tmp / f"d{sysid}.out").open("w"), stderr=subprocess.STDOUT, env=env, cwd=ROOT,
