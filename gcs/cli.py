@@ -122,6 +122,8 @@ def render(view: SwarmView) -> Any:
         reason = not_ready_reason(a)
         if st is not None and not a.fresh:  # silent (token or not): kept on screen, marked
             age_text, ready = f"[red]lost ({age_text})[/red]", "[red]lost[/red]"
+        elif st is None and a.alive:  # anyone can declare a token: shown, never a member
+            ready = "[yellow]token only[/yellow]"
         else:
             ready = "[green]ready[/green]" if reason is None else f"[yellow]{reason}[/yellow]"
         agent_counts = dict(status.rejected_by_reason()) if status else {}
@@ -146,6 +148,8 @@ def render(view: SwarmView) -> Any:
         )
     own = view.rejected()
     line = Text(f"GCS rejected: {_counts_text({r: own[r] for r in REASONS})}")
+    if view.bad_keys or view.oversize:
+        line.append(f"; keys without a sysid {view.bad_keys}, oversize payloads {view.oversize}")
     for warning in team_warnings(fresh):
         line.append("\n" + warning, style="yellow")
     refused = view.clock_refused()
@@ -177,14 +181,20 @@ def _heard(view: SwarmView) -> bool:
 
 
 def _discovered(t0: float, *, need_status: bool) -> Callable[[SwarmView], bool]:
-    """Predicate: listened SETTLE_S, the clock is fitted, every member has a state (and status)."""
+    """Predicate: listened SETTLE_S, the clock is fitted, every member has a state (and status),
+    and no token is without a state.
+
+    Tokens say whom to wait for (the links to the agents come up one by one: without them the
+    first agent heard would be the whole team), never who is a member: a token whose state does
+    not come (a keyless peer's) only makes the wait last ``--wait``, and is then shown as such.
+    """
 
     def pred(view: SwarmView) -> bool:
         if time.monotonic() - t0 < SETTLE_S or not view.clock.synced:
             return False
         members = view.members()
         agents = view.agents()
-        if not members:
+        if not members or view.token_only():
             return False
         return all(
             k in agents and agents[k].state is not None and (agents[k].status is not None or not need_status)
@@ -274,6 +284,9 @@ def cmd_go(conf: GcsConfig, args: argparse.Namespace) -> int:
         members = view.members()
         if not members:
             return _none_heard(conf, args.wait)
+        token_only = sorted(view.token_only())
+        if token_only:  # unauthenticated: shown, never waited for nor addressed
+            print("token only (no authenticated state, not members): sysid " + ", ".join(map(str, token_only)))
         reasons = readiness(view, sorted(members))
         not_ready = {k: r for k, r in reasons.items() if r is not None}
         for k, r in reasons.items():

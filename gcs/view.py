@@ -19,8 +19,16 @@ observed *before* the freshness check: at start-up the clock falls back to the G
 and a SITL running 10x has long left that behind -- every state would be "from the future"
 and the clock could never learn.
 
-Liveliness tokens carry no tag: they only say who claims to be there. A member with a token
-but no authenticated state shows up as "no state heard", which is what ``go`` must refuse.
+Liveliness tokens carry no tag: they only say who claims to be there, and anyone on the
+network can declare one. Members (:meth:`SwarmView.members`, what ``go`` waits for and
+addresses) are the agents whose authenticated states arrived within ``live_s``; a token alone
+is shown to the operator as "token only" (:meth:`SwarmView.token_only`) and decides nothing: a
+keyless peer's ``alive/7`` once made ``vl-gcs go`` refuse, waiting for 7's state.
+
+Hostile input is refused cheaply and counted: a payload whose length (read without copying it)
+is not its key's message size (:func:`protocol.messages.size_of`; ``oversize`` if longer), a
+key that ends in no sysid (``bad_keys``: strict ASCII 1..255), a header that does not match its
+key, and only then the tag. Log lines about drops are rate-limited per reason.
 
 Thread-safety: Zenoh runs the callbacks on its own threads; every access goes through one
 re-entrant :class:`threading.Condition`, which :meth:`SwarmView.wait_for` waits on.
@@ -40,13 +48,17 @@ from typing import Any
 
 from gcs.swarmclock import SwarmClock
 from protocol import keyspace
-from protocol.errors import REASONS, CodecError, KeyspaceError
+from protocol.errors import REASONS, CodecError
 from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
-from protocol.messages import AgentState, Event, Message, Status, decode
+from protocol.messages import AgentState, Event, Message, MsgType, Status, decode, size_of
+from protocol.ratelimit import LogLimiter, suffix
 from protocol.shared.zenoh_session import undeclare_all
 from protocol.signing import KeyLike, as_signer
 
 log = logging.getLogger("vlswarm.gcs")
+
+_LOG_EVERY_S = 5.0  # at most one log line per reason this often
+_TYPES: dict[type, MsgType] = {AgentState: MsgType.STATE, Status: MsgType.STATUS, Event: MsgType.EVENT}
 
 
 @dataclass(frozen=True)
@@ -110,6 +122,9 @@ class SwarmView:
         self._events: deque[Event] = deque(maxlen=self.config.events_kept)
         self._callback_errors = 0
         self._unjudged = 0
+        self._bad_keys = 0
+        self._oversize = 0
+        self._logs = LogLimiter(_LOG_EVERY_S)
         self._entities: list[Any] = []
 
     # ------------------------------------------------------------------ lifecycle
@@ -137,11 +152,15 @@ class SwarmView:
 
     # ------------------------------------------------------------------ queries
     def members(self) -> frozenset[int]:
-        """Sysids with a liveliness token, or whose last state arrived within ``live_s``."""
+        """Sysids whose last authenticated state arrived within ``live_s`` (tokens do not count)."""
         with self._cond:
             now = self._wall()
-            fresh = {k for k, (_, rx) in self._states.items() if now - rx <= self.config.live_s}
-            return frozenset(self._alive | fresh)
+            return frozenset(k for k, (_, rx) in self._states.items() if now - rx <= self.config.live_s)
+
+    def token_only(self) -> frozenset[int]:
+        """Sysids with a liveliness token and no state heard within ``live_s``: shown, not members."""
+        with self._cond:
+            return frozenset(self._alive - self.members())
 
     def agents(self) -> dict[int, AgentView]:
         """Every agent known and not forgotten (live or lost), by sysid."""
@@ -230,6 +249,19 @@ class SwarmView:
             return self._unjudged
 
     @property
+    def bad_keys(self) -> int:
+        """States, statuses, events and tokens dropped for a key that ends in no sysid 1..255
+        (the messages among them also counted as ``decode``)."""
+        with self._cond:
+            return self._bad_keys
+
+    @property
+    def oversize(self) -> int:
+        """Payloads longer than their key's message, dropped uncopied (also counted as ``decode``)."""
+        with self._cond:
+            return self._oversize
+
+    @property
     def callback_errors(self) -> int:
         """Bugs caught in callbacks (should stay 0)."""
         with self._cond:
@@ -260,12 +292,11 @@ class SwarmView:
         self._guard(self._handle, sample, Event)
 
     def _handle(self, sample: Any, kind: type) -> None:
-        key = str(sample.key_expr)
+        screened = self._screen(sample, _TYPES[kind])
+        if screened is None:
+            return
+        key, data = screened
         rx_wall = self._wall()
-        try:
-            data = sample.payload.to_bytes()
-        except Exception:
-            data = None
         with self._cond:
             msg = self._authenticate(data, key, kind)
             if msg is None:
@@ -296,18 +327,53 @@ class SwarmView:
                 self._events.append(msg)  # type: ignore[arg-type]
             self._cond.notify_all()
 
-    def _authenticate(self, data: bytes | None, key: str, kind: type) -> Message | None:
-        """Decode and check the tag and the key it came on; count and return None if it fails."""
+    def _screen(self, sample: Any, mtype: MsgType) -> tuple[str, bytes] | None:
+        """``(key, payload)`` worth authenticating, or None (counted). Cheapest check first:
+        the length Zenoh reports (an oversize payload is never copied), the key, the header."""
+        size = size_of(mtype)
         try:
-            if data is None:
-                raise CodecError("decode", f"unreadable payload on {key}")
+            n: int | None = len(sample.payload)
+        except Exception:
+            n = None
+        if n != size:
+            with self._cond:
+                if n is not None and n > size:
+                    self._oversize += 1
+                self._drop(CodecError("decode", f"{n} bytes on the {mtype.name.lower()} key, not {size}"))
+            return None
+        key = str(sample.key_expr)
+        sysid = keyspace.try_sysid_of(key)
+        if sysid is None:
+            with self._cond:
+                self._bad_keys += 1
+                self._drop(CodecError("decode", f"no sysid 1..255 at the end of {_shown(key)}"))
+            return None
+        try:
+            data = sample.payload.to_bytes()
+        except Exception:
+            data = b""
+        if len(data) != size or data[1] != mtype or data[2] != sysid:
+            # Signed or not, a message on another's key (or of another type): no tag needed to tell.
+            with self._cond:
+                self._drop(CodecError("decode", f"header does not match {_shown(key)}"))
+            return None
+        return key, data
+
+    def _drop(self, e: CodecError) -> None:
+        """Count a refusal (under the lock); log it at debug, one line per reason per 5 s."""
+        self._rx.count(e.reason)
+        held = self._logs.admit(e.reason, self._wall())
+        if held is not None:
+            log.debug("dropped %s: %s%s", e.reason, e.detail, suffix(held))
+
+    def _authenticate(self, data: bytes, key: str, kind: type) -> Message | None:
+        """Decode and check the tag; count and return None if it fails."""
+        try:
             msg = decode(data, self._signer)
-            if not isinstance(msg, kind) or _key_sysid(key) != msg.sender:
-                # Authenticated but misplaced: a confused or hostile key holder.
-                raise CodecError("decode", f"{type(msg).__name__} from {msg.sender} on {key}")
+            if not isinstance(msg, kind):  # unreachable after _screen: kept as the rule
+                raise CodecError("decode", f"{type(msg).__name__} from {msg.sender} on {_shown(key)}")
         except CodecError as e:
-            self._rx.count(e.reason)
-            log.debug("dropped %s on %s: %s", e.reason, key, e.detail)
+            self._drop(e)
             return None
         return msg
 
@@ -347,11 +413,14 @@ class SwarmView:
     def _handle_alive(self, sample: Any) -> None:
         import zenoh
 
-        try:
-            sysid = keyspace.sysid_of(str(sample.key_expr))
-        except KeyspaceError:
-            return
+        sysid = keyspace.try_sysid_of(str(sample.key_expr))
         with self._cond:
+            if sysid is None:
+                self._bad_keys += 1
+                held = self._logs.admit("bad key", self._wall())
+                if held is not None:
+                    log.debug("dropped a liveliness token on %s%s", _shown(sample.key_expr), suffix(held))
+                return
             if sample.kind == zenoh.SampleKind.DELETE:
                 self._alive.discard(sysid)
             else:
@@ -365,14 +434,18 @@ class SwarmView:
         except Exception:
             with self._cond:
                 self._callback_errors += 1
-            log.exception("gcs view callback failed")
+                held = self._logs.admit("callback error", self._wall())
+            if held is not None:  # a bug that fires per message: one traceback per 5 s
+                log.exception("gcs view callback failed%s", suffix(held))
 
 
-def _key_sysid(key: str) -> int:
+def _shown(key: object) -> str:
+    """A key as a log line may show it: quoted, escaped, at most 80 characters."""
     try:
-        return keyspace.sysid_of(key)
-    except KeyspaceError:
-        return -1
+        text = repr(str(key))
+    except Exception:  # a hostile object's __str__
+        return "?"
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 __all__ = ["REASONS", "AgentView", "SwarmView", "ViewConfig"]

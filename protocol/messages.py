@@ -115,6 +115,17 @@ _SIZES: Final[dict[int, int]] = {
     MsgType.STATUS: STATUS_SIZE,
 }
 
+
+
+def size_of(mtype: int) -> int:
+    """The one payload size of message type ``mtype`` (tag included); KeyError if unknown.
+
+    What a subscriber checks on the length Zenoh reports, before copying the payload: a key
+    carries one type, so anything of another length is refused without being read (a flood
+    of 1 MB payloads otherwise cost a copy each, and memory the allocator kept)."""
+    return _SIZES[mtype]
+
+
 _I16 = (-32768, 32767)
 _I32 = (-(2**31), 2**31 - 1)
 

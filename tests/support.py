@@ -55,6 +55,9 @@ class FakePayload:
     def to_bytes(self) -> bytes:
         return self.data
 
+    def __len__(self) -> int:  # ZBytes has it: receivers check the length before copying
+        return len(self.data)
+
 
 class FakeSample:
     """A Zenoh sample as the subscriber callbacks read it: key, payload, kind."""

@@ -7,9 +7,10 @@ What it does:
 * follows the team's states and keeps each peer's last one, with its age
   (:meth:`PeerLink.view`);
 * declares a liveliness token ``.../alive/<sysid>`` and follows the others' (join and leave
-  events, :meth:`PeerLink.take_membership_events`);
+  events, :meth:`PeerLink.take_membership_events`: hints for the log, never membership);
 * drops and counts, per reason, what fails to decode, fails its tag, is replayed, stale, from
-  the future or from a sysid outside the team (:meth:`PeerLink.counters`);
+  the future or from a sysid outside the team (:meth:`PeerLink.counters`), logging at most one
+  line per reason every 5 s (:class:`protocol.ratelimit.LogLimiter`);
 * receives operator commands on ``.../cmd``, acks them on ``.../ack/<sysid>`` and tracks the
   highest authenticated command epoch seen -- from the operator or from a peer's state -- so
   an agent that missed a command follows its peers (:meth:`PeerLink.epoch_info`).
@@ -20,8 +21,18 @@ sending (states, acks, events), so a slow network never stalls a callback and a 
 daemon stops acking -- which is the truth about it.
 
 Trust: states and commands are authenticated (HMAC under the swarm key). Liveliness tokens
-are not (Zenoh carries them without our tag): they are used for prompt *leave* detection and
-as a hint; a peer is in :meth:`PeerLink.view` only through a fresh authenticated state.
+are not (Zenoh carries them without our tag, and anyone on the network can declare or drop
+``alive/2``): they are a hint shown in :meth:`PeerLink.members`, and decide nothing. A peer is
+in :meth:`PeerLink.view` through a fresh authenticated state and leaves it only when its last
+state goes stale; a token's leave once dropped the peer at once, and a keyless peer toggling
+``alive/2`` at 50 Hz made the team lose member 2 on most ticks.
+
+Hostile input is refused as cheaply as possible, in this order, each step counted: the
+payload's length as Zenoh reports it (one size per key, :func:`protocol.messages.size_of`:
+an oversize payload is never copied out of Zenoh), the key (strict ASCII sysid,
+:func:`protocol.keyspace.try_sysid_of`), the header bytes against the key, and only then the
+HMAC. With a team, the link subscribes to its members' state keys only, so states on any other
+key are not even sent to us.
 """
 
 from __future__ import annotations
@@ -37,7 +48,7 @@ from typing import Any, Final
 
 from protocol import keyspace
 from protocol.epochs import supersedes
-from protocol.errors import REASONS, CodecError, KeyspaceError, LinkError
+from protocol.errors import REASONS, CodecError, LinkError
 from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
 from protocol.messages import (
     MAX_PHASE,
@@ -47,15 +58,20 @@ from protocol.messages import (
     CommandCode,
     Event,
     EventCode,
+    MsgType,
     OperatorCommand,
     Status,
+    size_of,
 )
+from protocol.ratelimit import LogLimiter, suffix
 from protocol.shared.zenoh_session import ZenohSettings, loopback_settings, open_session, undeclare_all
 from protocol.signing import KeyLike, as_signer
 
 log = logging.getLogger("vlswarm.peers")
 
-_LOG_EVERY_S: Final[float] = 5.0  # rate limit of rejection warnings, per reason
+_LOG_EVERY_S: Final[float] = 5.0  # rate limit of rejection warnings (and tracebacks), per reason
+_STATE_SIZE: Final[int] = size_of(MsgType.STATE)
+_COMMAND_SIZE: Final[int] = size_of(MsgType.COMMAND)
 _MAX_QUEUED: Final[int] = 256  # bound on queued commands/acks/membership events
 _CLOCK_WARN_EVERY_S: Final[float] = 30.0  # rate limit of clock warnings, per peer
 
@@ -179,7 +195,7 @@ class PeerLink:
         self._extra = {
             "sent": 0, "send_errors": 0, "joins": 0, "leaves": 0,
             "commands": 0, "acks_sent": 0, "ignored": 0, "callback_errors": 0,
-            "clock_warnings": 0,
+            "clock_warnings": 0, "bad_keys": 0, "oversize": 0,
         }  # fmt: skip
         self._clock_told: dict[int, tuple[float, int]] = {}  # sysid -> (monotonic time told, refusals then)
         self._peers: dict[int, tuple[AgentState, float]] = {}
@@ -191,7 +207,7 @@ class PeerLink:
         self._decision: tuple[int, AckResult] = (-1, AckResult.ACCEPTED)  # last ack(): epoch, result
         self._phase = 0
         self._seq = 0
-        self._last_log: dict[str, float] = {}
+        self._logs = LogLimiter(_LOG_EVERY_S)
         self._given_session = session
         self._session: Any | None = None
         self._entities: list[Any] = []
@@ -254,11 +270,12 @@ class PeerLink:
             )
             self._entities += [self._pub_state, self._pub_ack, self._pub_event, self._pub_status]
             remote = zenoh.Locality.REMOTE  # our own puts are not news
-            self._entities.append(
-                s.declare_subscriber(
-                    keyspace.state_all(cfg.swarm), self._on_state, allowed_origin=remote
-                )
-            )
+            # One subscriber per member: Zenoh then never routes to us a state on any other
+            # key (``state/²``, ``state/999``: a flood on them costs us nothing).
+            selectors = ([keyspace.state_all(cfg.swarm)] if cfg.team is None else
+                         [keyspace.state_key(cfg.swarm, k) for k in sorted(cfg.team - {cfg.sysid})])
+            for sel in selectors:
+                self._entities.append(s.declare_subscriber(sel, self._on_state, allowed_origin=remote))
             self._entities.append(
                 s.declare_subscriber(keyspace.cmd_key(cfg.swarm), self._on_command)
             )
@@ -414,7 +431,7 @@ class PeerLink:
 
         ``now`` (UNIX s, the link's clock by default) sets the ages, each on the peer's clock
         corrected by its estimated offset (:meth:`clock_offsets`); a peer whose last state
-        is older than ``stale_s``, or whose token left, is absent. Our own sysid is absent.
+        is older than ``stale_s`` is absent, whatever its token says. Our own sysid is absent.
         """
         now = self._clock() if now is None else now
         with self._lock:
@@ -430,12 +447,13 @@ class PeerLink:
         return out
 
     def members(self) -> frozenset[int]:
-        """Sysids whose liveliness token is present (unauthenticated: a hint, see module doc)."""
+        """Sysids whose liveliness token is present: unauthenticated, a hint for the operator
+        and the log that decides nothing (membership is :meth:`view`, see the module doc)."""
         with self._lock:
             return frozenset(self._alive)
 
     def take_membership_events(self) -> list[MembershipEvent]:
-        """Join/leave events since the last call, oldest first."""
+        """Token join/leave events since the last call, oldest first (hints, like :meth:`members`)."""
         with self._lock:
             out = list(self._events)
             self._events.clear()
@@ -459,7 +477,9 @@ class PeerLink:
         Extra keys: accepted, sent, send_errors, joins, leaves, commands, acks_sent, ignored
         (authenticated commands addressed to another agent), callback_errors (bugs caught),
         clock_refused (states refused for a clock offset beyond the limit; also in future or
-        stale), clock_warnings (warnings sent), clock_resyncs (estimates restarted: a jump).
+        stale), clock_warnings (warnings sent), clock_resyncs (estimates restarted: a jump),
+        bad_keys (a state or token whose key ends in no sysid; the states also in decode),
+        oversize (payloads longer than their key's message, dropped uncopied; also in decode).
         """
         with self._lock:
             out = self._rx.rejected()
@@ -479,16 +499,17 @@ class PeerLink:
         self._guard(self._handle_state, sample)
 
     def _handle_state(self, sample: Any) -> None:
+        screened = self._screen(sample, MsgType.STATE, _STATE_SIZE, per_agent=True)
+        if screened is None:
+            return
+        key, data = screened
         now = self._clock()
-        data = _payload(sample)
-        key = str(sample.key_expr)
         with self._lock:
             msg = self._accept(data, now, key)
             if msg is None:
                 return
-            if not isinstance(msg, AgentState) or _key_sysid(key) != msg.sysid:
-                # Authenticated but on the wrong key: a confused or hostile key holder.
-                self._reject(CodecError("decode", f"{type(msg).__name__} on {key}"))
+            if not isinstance(msg, AgentState):  # unreachable after _screen: kept as the rule
+                self._reject(CodecError("decode", f"{type(msg).__name__} on {key!r}"))
                 return
             if msg.sysid == self.config.sysid:
                 self._reject(CodecError("foreign", f"another agent claims our sysid {msg.sysid}"))
@@ -504,10 +525,13 @@ class PeerLink:
         self._guard(self._handle_command, sample)
 
     def _handle_command(self, sample: Any) -> None:
+        screened = self._screen(sample, MsgType.COMMAND, _COMMAND_SIZE, per_agent=False)
+        if screened is None:
+            return
+        key, data = screened
         now = self._clock()
-        data = _payload(sample)
         with self._lock:
-            msg = self._accept(data, now, str(sample.key_expr))
+            msg = self._accept(data, now, key)
             if msg is None:
                 return
             if not isinstance(msg, OperatorCommand):
@@ -542,9 +566,12 @@ class PeerLink:
         import zenoh
 
         now = self._clock()
-        try:
-            sysid = keyspace.sysid_of(str(sample.key_expr))
-        except KeyspaceError:
+        key = str(sample.key_expr)
+        sysid = keyspace.try_sysid_of(key)
+        if sysid is None:
+            with self._lock:
+                self._extra["bad_keys"] += 1
+                self._log_drop("bad key", f"liveliness token on {_shown(key)}: no sysid 1..255 at its end")
             return
         if sysid == self.config.sysid:
             return
@@ -554,9 +581,9 @@ class PeerLink:
         with self._lock:
             if sample.kind == zenoh.SampleKind.DELETE:
                 if sysid in self._alive:
+                    # Not a reason to drop the peer: anyone can declare and drop its token.
+                    # A peer that left stops sending states, and goes stale within stale_s.
                     self._alive.discard(sysid)
-                    # A graceful leave: drop the entry now rather than waiting for staleness.
-                    self._peers.pop(sysid, None)
                     self._extra["leaves"] += 1
                     self._events.append(MembershipEvent("leave", sysid, now))
             elif sysid not in self._alive:
@@ -572,31 +599,57 @@ class PeerLink:
         except Exception:
             with self._lock:
                 self._extra["callback_errors"] += 1
-            log.exception("peer link callback failed on %s", getattr(sample, "key_expr", "?"))
+                held = self._logs.admit("callback error", time.monotonic())
+            if held is not None:  # a bug that fires per message must not fill the disk either
+                log.exception("peer link callback failed on %s%s", _shown(getattr(sample, "key_expr", "?")),
+                              suffix(held))
 
-    def _accept(self, data: bytes | None, now: float, key: str) -> Any | None:
-        """Receiver.accept under the lock; None (counted, logged) on refusal."""
-        if data is None:
-            self._reject(CodecError("decode", f"unreadable payload on {key}"))
+    def _screen(self, sample: Any, mtype: MsgType, size: int, *, per_agent: bool) -> tuple[str, bytes] | None:
+        """``(key, payload)`` of a sample worth authenticating, or None (counted, logged).
+
+        Cheapest check first: the length (no copy), the key, the header against both."""
+        n = _length(sample)
+        if n != size:
+            with self._lock:
+                if n is not None and n > size:
+                    self._extra["oversize"] += 1
+                self._reject(CodecError("decode", f"{'unreadable' if n is None else n} bytes on the "
+                                        f"{mtype.name.lower()} key, not {size}"))
             return None
+        key = str(sample.key_expr)
+        sysid = keyspace.try_sysid_of(key) if per_agent else 0
+        if sysid is None:
+            with self._lock:
+                self._extra["bad_keys"] += 1
+                self._reject(CodecError("decode", f"no sysid 1..255 at the end of {_shown(key)}"))
+            return None
+        data = _payload(sample)
+        if data is None or len(data) != size or data[1] != mtype or (per_agent and data[2] != sysid):
+            # Signed or not, a message on another's key (or of another type) is refused: the
+            # tag need not be computed to know.
+            with self._lock:
+                self._reject(CodecError("decode", f"header does not match {_shown(key)}"))
+            return None
+        return key, data
+
+    def _accept(self, data: bytes, now: float, key: str) -> Any | None:
+        """Receiver.accept under the lock; None (counted, logged) on refusal."""
         try:
             return self._rx.accept(data, round(now * 1000))
         except CodecError as e:
-            self._log_reject(e, key)
+            self._log_drop(e.reason, f"{_shown(key)}: {e.detail}")
             return None
 
     def _reject(self, e: CodecError) -> None:
+        """Count a refusal decided here (under the lock) and log it, rate-limited."""
         self._rx.count(e.reason)
-        self._log_reject(e, "")
+        self._log_drop(e.reason, e.detail)
 
-    def _log_reject(self, e: CodecError, key: str) -> None:
-        t = time.monotonic()
-        if t - self._last_log.get(e.reason, -1e9) >= _LOG_EVERY_S:
-            self._last_log[e.reason] = t
-            log.warning("dropped %s message %s(%s); counted, further ones logged at debug",
-                        e.reason, key, e.detail)  # fmt: skip
-        else:
-            log.debug("dropped %s %s (%s)", e.reason, key, e.detail)
+    def _log_drop(self, reason: str, detail: str) -> None:
+        held = self._logs.admit(reason, time.monotonic())
+        if held is not None:
+            log.warning("dropped %s: %s; counted, at most one line per %g s%s", reason, detail, _LOG_EVERY_S,
+                        suffix(held))
 
     def _send_ack(self, cmd: OperatorCommand, result: AckResult, agent_epoch: int) -> None:
         with self._lock:
@@ -638,11 +691,23 @@ def _payload(sample: Any) -> bytes | None:
         return None
 
 
-def _key_sysid(key: str) -> int:
+def _length(sample: Any) -> int | None:
+    """The payload's length without copying it out of Zenoh (``len`` of a ZBytes); None if
+    there is none to read."""
     try:
-        return keyspace.sysid_of(key)
-    except KeyspaceError:
-        return -1
+        n = len(sample.payload)
+    except Exception:
+        return None
+    return n if isinstance(n, int) else None
+
+
+def _shown(key: object) -> str:
+    """A key as a log line may show it: quoted, escaped (no forged line breaks), at most 80 characters."""
+    try:
+        text = repr(str(key))
+    except Exception:  # a hostile object's __str__
+        return "?"
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _clamp_i32(v: int) -> int:

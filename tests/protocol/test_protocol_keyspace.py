@@ -12,15 +12,31 @@ from protocol.errors import KeyspaceError
     "\u0662",  # ARABIC-INDIC DIGIT TWO: int() reads it as 2
     "\u00b2",  # SUPERSCRIPT TWO: isdigit() is True, int() raises ValueError
     "\uff12",  # FULLWIDTH DIGIT TWO
+    "\u0967",  # DEVANAGARI DIGIT ONE
+    "\U0001d7d0",  # MATHEMATICAL BOLD DIGIT TWO
+    "\u2460",  # CIRCLED DIGIT ONE (isdigit() is True)
+    "1\u0662",  # an ASCII digit then an Arabic-Indic one
+    "\u00b9\u00b2",  # SUPERSCRIPT ONE TWO
     "",
     "007",  # not the form we publish: one sysid would have two names
+    "02",
+    "00",
     "0",
+    "000",
     "256",
+    "999",
+    "1000",
     "-1",
     "+1",
+    "-0",
     " 1",
     "1 ",
+    "\t1",
     "1\n",
+    "1\x00",
+    "0x1",
+    "1.0",
+    "12a",
     "1_0",
     "1e2",
     "99999999999999999999999",

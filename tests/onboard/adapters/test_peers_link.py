@@ -186,7 +186,7 @@ def test_bad_input_on_the_wire_is_counted(swarm: Swarm) -> None:
             (state_key(SWARM, 2), b"\x01\x01 random bytes"),  # decode
             (state_key(SWARM, 2), st(2, 1, now_ms, key=b"w" * 32)),  # auth (wrong key)
             (state_key(SWARM, 2), captured[0]),  # replay (agent 2 has since sent newer ones)
-            (state_key(SWARM, 9), st(9, 1, now_ms)),  # foreign: sysid 9 is not in the team
+            (state_key(SWARM, 9), st(9, 1, now_ms)),  # not in the team: not subscribed, never routed to us
             (state_key(SWARM, 2), st(2, 2**31, now_ms + 60_000)),  # future
             (state_key(SWARM, 2), st(2, 2**31, now_ms - 60_000)),  # stale
             (cmd_key(SWARM), OperatorCommand(255, 1, 9, 1, now_ms).encode(b"w" * 32)),  # auth
@@ -194,7 +194,7 @@ def test_bad_input_on_the_wire_is_counted(swarm: Swarm) -> None:
         wait_until(lambda: 2 in link.view(), 3)
         for key, payload in sends:
             s.put(key, payload)
-        expected = {"decode": 1, "auth": 2, "replay": 1, "foreign": 1, "future": 1, "stale": 1}
+        expected = {"decode": 1, "auth": 2, "replay": 1, "foreign": 0, "future": 1, "stale": 1}
 
         def done() -> bool:
             c = link.counters()

@@ -159,8 +159,8 @@ def test_epoch_followed_from_peer_state() -> None:
     assert link.epoch_info().epoch == 4
 
 
-def test_membership_events() -> None:
-    link, _, _ = make_link()
+def test_membership_events_are_hints_that_decide_nothing() -> None:
+    link, clock, _ = make_link()
 
     def alive(sysid: int, kind: object) -> None:
         link._on_alive(FakeSample(alive_key(SW, sysid), FakePayload(b""), kind))
@@ -169,14 +169,57 @@ def test_membership_events() -> None:
     alive(2, zenoh.SampleKind.PUT)  # duplicate: one join
     alive(1, zenoh.SampleKind.PUT)  # our own token: not news
     alive(9, zenoh.SampleKind.PUT)  # outside the team
+    alive(3, zenoh.SampleKind.PUT)  # a token without a state: not in the view
     feed_state(link, 2, state(2, 1, T0))
-    assert link.members() == {2} and link.view()[2].alive
+    assert link.members() == {2, 3} and set(link.view()) == {2} and link.view()[2].alive
+    for _ in range(50):  # anyone can drop and re-declare alive/2: the peer stays
+        alive(2, zenoh.SampleKind.DELETE)
+        assert set(link.view()) == {2}
+        alive(2, zenoh.SampleKind.PUT)
     alive(2, zenoh.SampleKind.DELETE)
-    assert link.members() == frozenset() and 2 not in link.view()
-    assert [(e.kind, e.sysid) for e in link.take_membership_events()] == [("join", 2),
-                                                                          ("leave", 2)]
+    assert link.members() == {3} and set(link.view()) == {2} and not link.view()[2].alive
+    clock.t = T0 + 1.01  # it leaves when its last state goes stale (peers.timeout = 1 s)
+    assert link.view() == {}
+    events = [(e.kind, e.sysid) for e in link.take_membership_events()]
+    assert events[:2] == [("join", 2), ("join", 3)] and len(events) == 2 + 101
     c = link.counters()
-    assert (c["joins"], c["leaves"]) == (1, 1)
+    assert (c["joins"], c["leaves"]) == (52, 51)
+
+
+def test_hostile_keys_and_sizes_are_dropped_before_the_tag(caplog: pytest.LogCaptureFixture) -> None:
+    """Each refusal counted under its reason, oversize payloads never copied, no traceback."""
+
+    class Uncopied(FakePayload):
+        copies = 0
+
+        def to_bytes(self) -> bytes:
+            Uncopied.copies += 1
+            return self.data
+
+    link, _, _ = make_link()
+    good = state(2, 1, T0)
+    for tail in ("\u0662", "\u00b2", "02", "0", "256", "-2", " 2"):
+        link._on_state(FakeSample(f"vlswarm/{SW}/state/{tail}", FakePayload(good)))
+        link._on_alive(FakeSample(f"vlswarm/{SW}/alive/{tail}", FakePayload(b"")))
+    c = link.counters()
+    assert (c["bad_keys"], c["decode"], c["joins"], c["callback_errors"]) == (14, 7, 0, 0)
+    big = Uncopied(b"\0" * 1_000_000)
+    for _ in range(20):
+        link._on_state(FakeSample(state_key(SW, 2), big))
+        link._on_command(FakeSample(cmd_key(SW), big))
+    link._on_state(FakeSample(state_key(SW, 2), Uncopied(good + b"x")))  # one byte too many
+    link._on_state(FakeSample(state_key(SW, 2), Uncopied(good[:-1])))  # short: not oversize
+    assert Uncopied.copies == 0
+    c = link.counters()
+    assert (c["oversize"], c["decode"], c["auth"]) == (41, 7 + 42, 0)
+    feed_state(link, 2, good, key_sysid=3)  # 2's signed state on 3's key: refused before its tag
+    assert link.counters()["decode"] == 50 and link.view() == {}
+    feed_state(link, 2, good)
+    assert set(link.view()) == {2} and link.counters()["accepted"] == 1
+    assert "Traceback" not in caplog.text
+    # One line for each of the two reasons, in spite of 50 drops and 14 bad keys.
+    lines = [r for r in caplog.records if r.name == "vlswarm.peers" and r.levelname == "WARNING"]
+    assert len(lines) == 2, [r.getMessage() for r in lines]
 
 
 def test_publish_without_session_counts_errors() -> None:
