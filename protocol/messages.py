@@ -117,6 +117,10 @@ _SIZES: Final[dict[int, int]] = {
 
 
 
+#: The largest payload of any message type (an Event, 71 bytes).
+MAX_SIZE: Final[int] = max(_SIZES.values())
+
+
 def size_of(mtype: int) -> int:
     """The one payload size of message type ``mtype`` (tag included); KeyError if unknown.
 

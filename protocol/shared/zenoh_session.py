@@ -14,6 +14,12 @@ Two ways to configure a session:
 
 The default endpoints follow :func:`loopback_endpoint`: agent ``k`` listens on
 ``tcp/127.0.0.1:<base+k>`` and connects to every team member's port.
+
+Every session, from a file or not, gets a Zenoh low-pass filter on ``vlswarm/**`` (unless its
+configuration has filters of its own): a put larger than :data:`MAX_PAYLOAD` bytes is dropped
+by Zenoh on ingress, before any Python code sees it. Our messages are at most 71 bytes; a flood
+of 1 MB payloads otherwise cost a Python callback each. A Zenoh too old to have the filter
+(before 1.3) runs without it, and the receivers' own size checks refuse (and count) them.
 """
 
 from __future__ import annotations
@@ -35,6 +41,14 @@ log = logging.getLogger("vlswarm.zenoh")
 
 DEFAULT_BASE_PORT: Final[int] = 17400
 DEFAULT_LEASE_MS: Final[int] = 3000
+#: Puts larger than this on ``vlswarm/**`` are dropped by Zenoh itself: well above our largest
+#: message (protocol.messages.MAX_SIZE), so a newer version's message still reaches the codec
+#: and is refused there, counted, as an unsupported version.
+MAX_PAYLOAD: Final[int] = 1024
+_LOW_PASS: Final[str] = json.dumps([{
+    "id": "vlswarm-max-payload", "flows": ["ingress"], "messages": ["put"],
+    "key_exprs": ["vlswarm/**"], "size_limit": MAX_PAYLOAD,
+}])
 
 
 @dataclass(frozen=True)
@@ -130,7 +144,18 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         raise
     except Exception as e:  # zenoh raises ZError for a bad file or value
         raise LinkError(f"invalid zenoh configuration: {zenoh_error_text(e)}") from None
+    _add_low_pass(conf)
     return conf
+
+
+def _add_low_pass(conf: zenoh.Config) -> None:
+    """Zenoh's own size filter on our keys, unless the configuration has its own filters."""
+    try:
+        if json.loads(conf.get_json("low_pass_filter")):
+            return
+        conf.insert_json5("low_pass_filter", _LOW_PASS)
+    except Exception as e:  # a Zenoh without the filter: the receivers' size checks remain
+        log.debug("no zenoh low-pass filter: %s", zenoh_error_text(e))
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:

@@ -28,7 +28,7 @@ from protocol.flags import Flag
 from protocol.keys import write_key_file
 from protocol.keyspace import event_key, state_key, status_key
 from protocol.messages import MsgType, size_of
-from protocol.shared.zenoh_session import ZenohSettings, open_session
+from protocol.shared.zenoh_session import MAX_PAYLOAD, ZenohSettings, open_session
 from sitl.ports import free_ports
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -71,7 +71,7 @@ class Team:
 
 
 class Attacker:
-    """A keyless session: tokens for 7 and for keys that are no sysid, garbage and 1 MB payloads."""
+    """A keyless session: tokens for 7 and for keys that are no sysid, garbage and oversize payloads."""
 
     TAILS = ("\u0662", "\u00b2", "007", "256", "-1")
 
@@ -84,7 +84,7 @@ class Attacker:
         """Send ``n`` rounds; return what the view should count."""
         block = zenoh.CongestionControl.BLOCK
         put = self.session.put
-        big = bytes(1_000_000)
+        big = bytes(MAX_PAYLOAD)  # the largest Zenoh's low-pass filter lets through to the view
         state_size = size_of(MsgType.STATE)
         for _ in range(n):
             for tail in self.TAILS:  # bad keys: the view subscribes to state/*

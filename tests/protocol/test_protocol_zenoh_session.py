@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -126,3 +128,36 @@ def test_error_text_of_plain_and_odd_errors() -> None:
     assert zenoh_error_text(ValueError("plain")) == "plain"
     assert zenoh_error_text("x at /root/.cargo/a/lib.rs:12.") == "x"
     assert zenoh_error_text(RuntimeError("")) == "RuntimeError"
+
+
+@pytest.mark.integration
+def test_zenoh_drops_payloads_above_max_payload_before_python() -> None:
+    """The low-pass filter every session gets: a 1 MB put never reaches a callback, one of
+    MAX_PAYLOAD bytes does (the receivers' own size checks refuse it, counted)."""
+    import zenoh
+
+    from protocol.shared.zenoh_session import MAX_PAYLOAD, open_session
+    from sitl.ports import free_ports
+
+    ep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+    sizes: list[int] = []
+    done = threading.Event()
+
+    def on(sample: object) -> None:
+        n = len(sample.payload)  # type: ignore[attr-defined]
+        sizes.append(n)
+        if n == 1:
+            done.set()
+
+    block = zenoh.CongestionControl.BLOCK
+    with open_session(ZenohSettings(listen=(ep,))) as rx, open_session(ZenohSettings(connect=(ep,))) as tx:
+        sub = rx.declare_subscriber("vlswarm/t/state/*", on)
+        deadline = time.monotonic() + 10
+        while not sizes and time.monotonic() < deadline:  # the route is up once a probe arrives
+            tx.put("vlswarm/t/state/1", b"xx", congestion_control=block)
+            done.wait(0.05)
+        for n in (MAX_PAYLOAD + 1, 1_000_000, MAX_PAYLOAD, 1):  # 1 last: the control
+            tx.put("vlswarm/t/state/1", bytes(n), congestion_control=block)
+        assert done.wait(10)
+        sub.undeclare()
+    assert [n for n in sizes if n != 2] == [MAX_PAYLOAD, 1]

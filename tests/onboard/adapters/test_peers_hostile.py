@@ -23,7 +23,7 @@ from support import wait_until
 from onboard.adapters.peers import PeerLink, PeerLinkConfig
 from protocol.keyspace import cmd_key, state_key
 from protocol.messages import MsgType, size_of
-from protocol.shared.zenoh_session import ZenohSettings, open_session
+from protocol.shared.zenoh_session import MAX_PAYLOAD, ZenohSettings, open_session
 from sitl.ports import free_ports
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -94,10 +94,13 @@ def test_keyless_tokens_garbage_and_oversize_payloads(pair: Pair, caplog: pytest
         tokens.append(attacker.liveliness().declare_token(f"vlswarm/{SWARM}/alive/3"))  # a member never heard
         for _ in range(n_toggles):  # 2's token dropped and re-declared by someone else
             attacker.liveliness().declare_token(f"vlswarm/{SWARM}/alive/2").undeclare()
-        big = b"\x02\x01\x02" + bytes(1_000_000)
+        big = b"\x02\x01\x02" + bytes(1_000_000)  # dropped by Zenoh's low-pass filter: never seen
+        mid = b"\x02\x01\x02" + bytes(MAX_PAYLOAD - 3)  # within the filter: the link's size check
         for _ in range(n_big):
             put(state_key(SWARM, 2), big, congestion_control=block)
             put(cmd_key(SWARM), big, congestion_control=block)
+            put(state_key(SWARM, 2), mid, congestion_control=block)
+            put(cmd_key(SWARM), mid, congestion_control=block)
         for _ in range(n_forged):  # the right size and header: only the tag gives them away
             put(state_key(SWARM, 2), b"\x02\x01\x02" + os.urandom(state_size - 3), congestion_control=block)
             put(cmd_key(SWARM), b"\x02\x02\xff" + os.urandom(command_size - 3), congestion_control=block)
