@@ -37,6 +37,7 @@ key are not even sent to us.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -70,6 +71,11 @@ from protocol.signing import KeyLike, as_signer
 log = logging.getLogger("vlswarm.peers")
 
 _LOG_EVERY_S: Final[float] = 5.0  # rate limit of rejection warnings (and tracebacks), per reason
+#: Puts per second accepted on each key we subscribe to from each peer session (Zenoh drops the
+#: rest before Python): 5x a state stream at --speedup 10 (100 Hz), and what a keyless flood
+#: on a member's key gets through to the HMAC. Unlimited, 12,000 forged states per second
+#: reached each daemon and its loop fell from 9.5 to 5.7 ticks/s (bench/hostile.py, 3x).
+MAX_RATE_HZ: Final[float] = 500.0
 _STATE_SIZE: Final[int] = size_of(MsgType.STATE)
 _COMMAND_SIZE: Final[int] = size_of(MsgType.COMMAND)
 _MAX_QUEUED: Final[int] = 256  # bound on queued commands/acks/membership events
@@ -93,6 +99,8 @@ class PeerLinkConfig:
     (ACCEPTED, or OUTDATED if its epoch is older than ours); False: a command that advances
     the epoch is acked only when the daemon calls :meth:`PeerLink.ack` (after its phase
     manager decided); resends of the current epoch and outdated ones are answered anyway.
+    ``max_rate_hz``: puts per second Zenoh lets through from each peer session on each key we
+    subscribe to (:data:`MAX_RATE_HZ`; None: no limit), when the link opens its own session.
     """
 
     swarm: str
@@ -105,6 +113,7 @@ class PeerLinkConfig:
     auto_ack: bool = True
     max_clock_offset_s: float = 10.0
     warn_clock_offset_s: float = 1.0
+    max_rate_hz: float | None = MAX_RATE_HZ
 
     def __post_init__(self) -> None:
         keyspace.check_swarm(self.swarm)
@@ -241,6 +250,11 @@ class PeerLink:
         else:
             team = cfg.team if cfg.team is not None else ()
             settings = cfg.zenoh or loopback_settings(cfg.sysid, team)
+            keys = [keyspace.cmd_key(cfg.swarm)] + [keyspace.state_key(cfg.swarm, k) for k in sorted(team)
+                                                     if k != cfg.sysid]  # fmt: skip
+            if cfg.max_rate_hz is not None:
+                limits = tuple((k, cfg.max_rate_hz) for k in keys)
+                settings = dataclasses.replace(settings, rate_limits=settings.rate_limits + limits)
             self._session = open_session(settings)
         s = self._session
         try:

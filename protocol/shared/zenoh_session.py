@@ -59,6 +59,11 @@ class ZenohSettings:
     ``mode``: "peer", "client" or "router"; None keeps the file's (or "peer" by default).
     ``listen``/``connect``: endpoints such as ``tcp/127.0.0.1:17401``; empty keeps the file's.
     ``lease_ms``: transport lease for the default config (how soon a dead peer is dropped).
+    ``rate_limits``: ``(key expression, Hz)``: on ingress, at most that many puts per second on
+    that key from each transport (each peer session connected to us), the rest dropped by Zenoh
+    before any Python code runs (Zenoh's downsampling). Applied in peer mode only: through a
+    router every sender shares one transport, and a flood would then crowd out the genuine
+    sender's messages instead of the attacker's.
     """
 
     config_file: str | None = None
@@ -66,6 +71,7 @@ class ZenohSettings:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     lease_ms: int = DEFAULT_LEASE_MS
+    rate_limits: tuple[tuple[str, float], ...] = ()
 
 
 def loopback_endpoint(sysid: int, base_port: int = DEFAULT_BASE_PORT) -> str:
@@ -145,7 +151,22 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     except Exception as e:  # zenoh raises ZError for a bad file or value
         raise LinkError(f"invalid zenoh configuration: {zenoh_error_text(e)}") from None
     _add_low_pass(conf)
+    if settings.rate_limits:
+        _add_rate_limits(conf, settings.rate_limits)
     return conf
+
+
+def _add_rate_limits(conf: zenoh.Config, limits: tuple[tuple[str, float], ...]) -> None:
+    """Zenoh downsampling rules (per transport and key) beside the configuration's own."""
+    try:
+        if json.loads(conf.get_json("mode")) != "peer":
+            return
+        rules = json.loads(conf.get_json("downsampling")) or []
+        rules.append({"id": "vlswarm-rate-limits", "flows": ["ingress"], "messages": ["put"],
+                      "rules": [{"key_expr": k, "freq": float(hz)} for k, hz in limits]})
+        conf.insert_json5("downsampling", json.dumps(rules))
+    except Exception as e:  # a Zenoh without downsampling: every put reaches the callbacks
+        log.debug("no zenoh rate limits: %s", zenoh_error_text(e))
 
 
 def _add_low_pass(conf: zenoh.Config) -> None:

@@ -20,7 +20,7 @@ import pytest
 import zenoh
 from support import wait_until
 
-from onboard.adapters.peers import PeerLink, PeerLinkConfig
+from onboard.adapters.peers import MAX_RATE_HZ, PeerLink, PeerLinkConfig
 from protocol.keyspace import cmd_key, state_key
 from protocol.messages import MsgType, size_of
 from protocol.shared.zenoh_session import MAX_PAYLOAD, ZenohSettings, open_session
@@ -35,13 +35,15 @@ BAD_TAILS = ("\u0662", "\u00b2", "\uff12", "02", "0", "256", "-2", "2x")
 
 
 class Pair:
-    """Agents 1 and 2 of team {1, 2, 3} ticking at 10 Hz; each tick records whom 1 sees."""
+    """Agents 1 and 2 of team {1, 2, 3} ticking at 10 Hz; each tick records whom 1 sees.
 
-    def __init__(self) -> None:
+    ``max_rate_hz`` None: no Zenoh rate limit, so that every hostile message reaches the link."""
+
+    def __init__(self, max_rate_hz: float | None = None) -> None:
         ports = free_ports(2)
         self.endpoints = [f"tcp/127.0.0.1:{p}" for p in ports]
         self.links = {
-            k: PeerLink(PeerLinkConfig(swarm=SWARM, sysid=k, team=TEAM, zenoh=ZenohSettings(
+            k: PeerLink(PeerLinkConfig(swarm=SWARM, sysid=k, team=TEAM, max_rate_hz=max_rate_hz, zenoh=ZenohSettings(
                 listen=(self.endpoints[k - 1],), connect=tuple(self.endpoints[:k - 1]))), KEY)
             for k in (1, 2)
         }  # fmt: skip
@@ -65,9 +67,9 @@ class Pair:
             link.close()
 
 
-@pytest.fixture
-def pair() -> Iterator[Pair]:
-    p = Pair()
+@pytest.fixture(params=[None], ids=["unlimited"])
+def pair(request: pytest.FixtureRequest) -> Iterator[Pair]:
+    p = Pair(request.param)
     try:
         wait_until(lambda: 2 in p.links[1].view() and 1 in p.links[2].view(), 10, "1 and 2 hear each other")
         yield p
@@ -155,3 +157,31 @@ def test_a_flood_on_keys_outside_the_team_never_reaches_the_link(pair: Pair) -> 
     assert n > 1000
     assert {k: after[k] - before[k] for k in ("decode", "bad_keys", "foreign", "oversize")} == dict.fromkeys(
         ("decode", "bad_keys", "foreign", "oversize"), 0)
+
+
+@pytest.mark.parametrize("pair", [MAX_RATE_HZ], ids=["limited"], indirect=True)
+def test_zenoh_limits_a_flood_on_a_members_key_per_sender(pair: Pair) -> None:
+    """Forged states on 2's key as fast as the attacker can put them: Zenoh lets at most
+    MAX_RATE_HZ a second of them through to the HMAC, and 2's genuine states (from another
+    session) all the same: 2 is in the view on every tick."""
+    link = pair.links[1]
+    before = link.counters()
+    ticks0 = len(pair.seen_by_1)
+    attacker = open_session(ZenohSettings(connect=tuple(pair.endpoints)))
+    forged = b"\x02\x01\x02" + bytes(size_of(MsgType.STATE) - 3)
+    try:
+        pub = attacker.declare_publisher(state_key(SWARM, 2), congestion_control=zenoh.CongestionControl.BLOCK)
+        t0 = time.monotonic()
+        n = 0
+        while time.monotonic() - t0 < 1.5 or len(pair.seen_by_1) < ticks0 + 10:
+            pub.put(forged)
+            n += 1
+        wall = time.monotonic() - t0
+        wait_until(lambda: link.counters()["auth"] > before["auth"], 5, "some forged states counted")
+    finally:
+        attacker.close()
+    refused = link.counters()["auth"] - before["auth"]
+    assert n > 4 * MAX_RATE_HZ * wall  # the attacker did flood, well above the limit
+    assert 1 <= refused <= MAX_RATE_HZ * (wall + 0.5), (refused, n, wall)
+    seen = pair.seen_by_1[ticks0:]
+    assert len(seen) >= 10 and all(s == {2} for s in seen), seen
