@@ -75,8 +75,10 @@ def attacker(kind: str, connect: list[str], team: list[int], big: int) -> None:
         for i in range(big):
             session.put(state_key(SWARM, team[0]) if i % 2 == 0 else cmd_key(SWARM), payload, congestion_control=block)
             sent += 1
-        # The control, last on the same session: once it is counted, every 1 MB one has arrived.
-        session.put(state_key(SWARM, team[0]), payload[:size_of(MsgType.STATE)], congestion_control=block)
+        # The control, last on the same session: once it is counted, every 1 MB one has arrived
+        # (on another key: Zenoh's rate limit would drop it right after the others on theirs).
+        control = b"\x02\x01" + bytes([team[1]]) + bytes(size_of(MsgType.STATE) - 3)
+        session.put(state_key(SWARM, team[1]), control, congestion_control=block)
     else:
         drop = zenoh.CongestionControl.DROP
         pubs = [session.declare_publisher(state_key(SWARM, k), congestion_control=drop) for k in team]
