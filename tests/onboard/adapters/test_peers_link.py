@@ -39,6 +39,9 @@ class Swarm:
         return tuple(f"tcp/127.0.0.1:{p}" for k, p in self.ports.items() if k != exclude)
 
     def add(self, sysid: int, **cfg: object) -> PeerLink:
+        # Bursts of bad messages on one key are put here: Zenoh's per-session rate limit
+        # (test_peers_hostile.py) would let only the first of each burst through.
+        cfg.setdefault("max_rate_hz", None)
         port = self.ports.setdefault(sysid, free_ports(1)[0])
         settings = ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",),
                                  connect=self.endpoints(exclude=sysid))  # fmt: skip
