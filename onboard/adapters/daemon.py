@@ -305,10 +305,14 @@ class Daemon:
             # Tell the twin, so that it reports the duplicate to the operator: a few of our own
             # states (their low seqs are refused as replays by everyone else).
             p = self.fusion.position
-            for _ in range(TWIN_COUNT + 1):
+            for _ in range(TWIN_COUNT + 2):
                 peers.publish_state(lat=p.lat if p else 0.0, lon=p.lon if p else 0.0, alt=p.alt if p else 0.0,
                                     vn=0.0, ve=0.0, vd=0.0, phase=0, epoch=0,
                                     time_s=self.fusion.time() if self.fusion.unix_minus_boot is not None else None)
+                # Spaced, and the session kept open a moment: Zenoh batches puts, and closing
+                # at once could drop them.
+                gap = time.monotonic() + 0.1
+                self._wait(lambda g=gap: time.monotonic() >= g, gap + 5.0, "telling the twin")
             raise DaemonError(
                 f"sysid {self.sysid} is already flown by another vl-onboard (its states are on "
                 f"{state_key(self.mission.team.name, self.sysid)}): not taking control")

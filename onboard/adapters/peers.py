@@ -553,17 +553,16 @@ class PeerLink:
                 log.info("epoch %d (%s) adopted from peer %d", msg.epoch, self._epoch.command.name,
                          msg.sysid)  # fmt: skip
 
-    def _own_key_state(self, data: bytes | None, now: float, key: str) -> None:
+    def _own_key_state(self, data: bytes, now: float, key: str) -> None:
         """A state on our own sysid's key: never a peer (refused as foreign), but if it is
         authenticated, fresh and of a seq we did not send, another daemon flies our sysid."""
         with self._lock:
-            self._reject(CodecError("foreign", f"a state on our own sysid's key {key}"))
-            if data is None:
-                return
             try:
                 msg = decode(data, self._signer)
-            except CodecError:
-                return  # counted as foreign above; a keyless sender proves nothing
+            except CodecError as e:  # a keyless sender proves nothing: counted as what it is
+                self._reject(e)
+                return
+            self._reject(CodecError("foreign", f"a state on our own sysid's key {key}"))
             fresh = abs(msg.time_ms - now * 1000) <= self.config.stale_s * 1000 + _TWIN_SLACK_MS
             if isinstance(msg, AgentState) and msg.sysid == self.config.sysid and fresh \
                     and self._sent.get(msg.seq) != msg.time_ms:
