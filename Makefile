@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q -n $(JOBS) --dist loadfile -m "not integration and not arduplane"; a=$$?; \
+	$(BIN)/python -m pytest -q -n $(JOBS) --dist worksteal -m "not integration and not arduplane"; a=$$?; \
 	$(BIN)/python -m pytest -q -m "integration or arduplane"; b=$$?; \
 	test $$a -eq 0 -a $$b -eq 0
 JOBS ?= 2
