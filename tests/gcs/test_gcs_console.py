@@ -13,6 +13,7 @@ import io
 import json
 import os
 import re
+import signal
 import sys
 import threading
 import time
@@ -356,6 +357,9 @@ def test_watch_ends_cleanly_on_ctrl_c(team: Swarm, tmp_path: Path, key_file: Pat
         return render(view)
 
     monkeypatch.setattr(gcs_cli, "render", spy)
+    # interrupt_main() does nothing while SIGINT is ignored, as it is in a test run started in
+    # the background of a shell without job control: Ctrl-C's handler, as in a terminal.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def operator() -> None:  # presses Ctrl-C once the console has shown the whole team
         with shown:
@@ -364,7 +368,10 @@ def test_watch_ends_cleanly_on_ctrl_c(team: Swarm, tmp_path: Path, key_file: Pat
 
     t = threading.Thread(target=operator, daemon=True)
     t.start()
-    code, out, err = gcs(capsys, *base_args(tmp_path, team, key_file), "watch")
+    try:
+        code, out, err = gcs(capsys, *base_args(tmp_path, team, key_file), "watch")
+    finally:
+        signal.signal(signal.SIGINT, previous)
     t.join()
     assert code == 0
     assert "Traceback" not in err and "KeyboardInterrupt" not in err

@@ -72,7 +72,10 @@ def test_demo_completes_under_a_hostile_peer(tmp_path: Path) -> None:
 
 def test_sigint_stops_every_child(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    p = subprocess.Popen(_demo(out), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    # SIGINT as an operator's terminal delivers it: a test run started in the background of a
+    # shell without job control has SIGINT ignored, and a child inherits that.
+    p = subprocess.Popen(_demo(out), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     logs = out / "logs"
     deadline = time.monotonic() + 60
     # Wait until every daemon is up and flying its take-off, then interrupt as an operator would.
