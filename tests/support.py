@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import random
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -29,6 +30,14 @@ T = TypeVar("T")
 
 ROOT = Path(__file__).resolve().parents[1]  # the repository
 PAPER = ROOT / "examples" / "paper.toml"  # the paper's mission (Table I, Section IV-B)
+
+
+def vl_onboard(mission: Path, port: int, sysid: int, key_file: Path, zenoh_conf: Path, log_dir: Path,
+               *extra: str) -> list[str]:
+    """The command line of one vl-onboard flying the stub vehicle on ``port``."""
+    return [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(mission),
+            "--mavlink", f"tcp:127.0.0.1:{port}", "--sysid", str(sysid), "--key-file", str(key_file),
+            "--zenoh-config", str(zenoh_conf), "--log-dir", str(log_dir), *extra]
 
 
 def wait_until(cond: Callable[[], T], timeout: float, what: str = "condition",

@@ -298,9 +298,14 @@ class Daemon:
         peers = self.peers
         assert peers is not None
         until = time.monotonic() + TWIN_LISTEN_S
-        self._wait(lambda: time.monotonic() >= until or peers.twin(count=TWIN_COUNT) is not None,
-                   until + 5.0, "listening for a twin")
-        if peers.twin(count=TWIN_COUNT) is not None:
+        twin: list[int | None] = [None]
+
+        def heard() -> bool:
+            twin[0] = peers.twin(count=TWIN_COUNT)
+            return twin[0] is not None or time.monotonic() >= until
+
+        self._wait(heard, until + 5.0, "listening for a twin")
+        if twin[0] is not None:
             self._passive = True
             # Tell the twin, so that it reports the duplicate to the operator: a few of our own
             # states (their low seqs are refused as replays by everyone else).

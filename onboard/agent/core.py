@@ -24,7 +24,7 @@ from onboard.agent.phases import (
     extrapolated,
     live_peers,
 )
-from onboard.agent.takeoff import TakeoffSequencer
+from onboard.agent.takeoff import TakeoffSequencer, TakeoffState
 from onboard.law import coordination as co
 from onboard.law.anticollision import avoidance_acceleration
 from onboard.law.commands import CommandBudget, GuidedCommand, TurnEfficiency, acceleration_to_command
@@ -76,9 +76,9 @@ class AgentCore:
         actions: list[Action] = []
         takeoff_done = False
         if self.manager.phase == Phase.TAKEOFF:
-            timeout = m.peers.timeout
-            team_flying = any(p.phase >= Phase.WAIT and p.age <= timeout and p.sysid != self.sysid
-                              for p in peers)
+            # Only the sequencer's first decision reads it (restart in flight): not every tick.
+            team_flying = self.sequencer.state == TakeoffState.WAIT_POSITION and any(
+                p.phase >= Phase.WAIT and p.age <= m.peers.timeout and p.sysid != self.sysid for p in peers)
             acts, takeoff_done = self.sequencer.step(now, own, team_flying)
             actions.extend(acts)
         if own.mode != self._last_mode:

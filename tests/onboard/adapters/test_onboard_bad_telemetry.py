@@ -22,13 +22,12 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from support import FAILSAFE, PAPER, ROOT, Gcs, wait_until
+from support import FAILSAFE, PAPER, ROOT, Gcs, vl_onboard, wait_until
 
 from protocol import keyspace
 from protocol.ardupilot import MavCmd, PlaneMode
@@ -63,9 +62,7 @@ class Flight:
         self.logs = tmp / "logs"
         self.out = tmp / "daemon.out"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(PAPER),
-             "--mavlink", f"tcp:127.0.0.1:{self.port}", "--sysid", "1", "--key-file", str(key),
-             "--zenoh-config", str(conf), "--log-dir", str(self.logs)],
+            vl_onboard(PAPER, self.port, 1, key, conf, self.logs),
             stdout=self.out.open("w"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
         gcs = tmp / "gcs.json5"

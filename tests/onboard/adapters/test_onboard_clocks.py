@@ -13,12 +13,11 @@ import json
 import os
 import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support import FAILSAFE, PAPER, ROOT, wait_until
+from support import FAILSAFE, PAPER, ROOT, vl_onboard, wait_until
 
 from gcs.cli import render
 from gcs.view import SwarmView
@@ -50,9 +49,7 @@ class Pair:
             conf = tmp / f"zenoh-{sysid}.json5"
             conf.write_text(loopback_config_text([endpoints[i]], [e for e in endpoints if e != endpoints[i]]))
             self.procs[sysid] = subprocess.Popen(
-                [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION), "--mavlink",
-                 f"tcp:127.0.0.1:{base + 10 * i}", "--sysid", str(sysid), "--key-file", str(key_file),
-                 "--zenoh-config", str(conf), "--log-dir", str(tmp / "logs")],
+                vl_onboard(MISSION, base + 10 * i, sysid, key_file, conf, tmp / "logs"),
                 stdout=(tmp / f"d{sysid}.out").open("w"), stderr=subprocess.STDOUT, env=env, cwd=ROOT,
             )
         gcs = tmp / "gcs.json5"

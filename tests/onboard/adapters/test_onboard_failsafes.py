@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from support import FAILSAFE, PAPER, ROOT, wait_until
+from support import FAILSAFE, PAPER, ROOT, vl_onboard, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd, PlaneMode
@@ -65,9 +65,7 @@ class Flight:
         self.logs = tmp / "logs"
         self.out = tmp / "daemon.out"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION),
-             "--mavlink", f"tcp:127.0.0.1:{base}", "--sysid", "1", "--key-file", str(key),
-             "--zenoh-config", str(conf), "--log-dir", str(self.logs), *extra],
+            vl_onboard(MISSION, base, 1, key, conf, self.logs, *extra),
             stdout=self.out.open("w"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
 
@@ -295,51 +293,73 @@ def test_the_override_flies_without_the_gcs_failsafe_and_says_so_loudly(
     assert unsafe[1].startswith("UNSAFE: FS_LONG_ACTN = 0")
 
 
-def test_an_internal_error_hands_the_aircraft_to_loiter(tmp_path: Path) -> None:
-    """Any exception in the loop: LOITER is commanded and confirmed, then the error propagates
-    (vl-onboard prints one line and exits 3). In-process, so that the fault can be injected."""
-    import threading
+class InProcess:
+    """One stub vehicle and a Daemon run in this process, so that a fault can be injected into
+    it; its run() goes on in a thread, and ``outcome`` gets what it returned or raised."""
 
-    from onboard.adapters.daemon import Daemon, DaemonConfig
-    from onboard.adapters.mavlink_link import LinkConfig
-    from protocol.shared.zenoh_session import ZenohSettings
+    def __init__(self, tmp: Path) -> None:
+        import threading
 
-    base = free_ports(1)[0]
-    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, params=FAILSAFE))
-    try:
-        conf = tmp_path / "zenoh.json5"
+        from onboard.adapters.daemon import Daemon, DaemonConfig
+        from onboard.adapters.mavlink_link import LinkConfig
+        from protocol.shared.zenoh_session import ZenohSettings
+
+        base = free_ports(1)[0]
+        self.h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, params=FAILSAFE))
+        self.v = self.h.swarm.vehicle(1)
+        conf = tmp / "zenoh.json5"
         conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))
         cfg = DaemonConfig(mission=load(MISSION), link=LinkConfig(f"tcp:127.0.0.1:{base}"),
                            key=b"k" * 8 + bytes(range(24)), sysid=1, zenoh=ZenohSettings(config_file=str(conf)),
-                           log_dir=tmp_path / "logs")
-        d = Daemon(cfg)
-        failure: list[BaseException] = []
+                           log_dir=tmp / "logs")
+        self.stop = threading.Event()
+        self.d = Daemon(cfg, self.stop)
+        self.outcome: list[object] = []
+        self.thread = threading.Thread(target=self._fly, daemon=True)
+        self.thread.start()
 
-        def fly() -> None:
-            try:
-                d.run()
-            except BaseException as e:  # what the test is about
-                failure.append(e)
+    def _fly(self) -> None:
+        try:
+            self.outcome.append(self.d.run())
+        except BaseException as e:  # what the tests are about
+            self.outcome.append(e)
 
-        th = threading.Thread(target=fly, daemon=True)
-        th.start()
-        v = h.swarm.vehicle(1)
+    def in_phase_1(self) -> None:
+        d, v = self.d, self.v
         wait_until(lambda: d.core is not None and d.core.manager.phase >= 1 and int(v.ap.mode) == PlaneMode.GUIDED,
-                   140 / SPEEDUP + 10, "GUIDED in phase 1", check=lambda: None if th.is_alive() else pytest.fail(
-                       f"daemon stopped: {failure}"))
+                   140 / SPEEDUP + 10, "GUIDED in phase 1",
+                   check=lambda: None if self.thread.is_alive() else pytest.fail(f"daemon stopped: {self.outcome}"))
 
-        def broken(*a: object, **k: object) -> None:
-            raise ZeroDivisionError("injected")
+    def close(self) -> None:
+        self.h.stop()
 
-        d.core.step = broken  # type: ignore[method-assign]
-        th.join(15.0)
-        assert not th.is_alive() and failure and isinstance(failure[0], ZeroDivisionError)
-        assert int(v.ap.mode) == PlaneMode.LOITER
+
+@pytest.fixture
+def in_process(tmp_path: Path) -> Iterator[InProcess]:
+    f = InProcess(tmp_path)
+    try:
+        yield f
     finally:
-        h.stop()
+        f.close()
 
 
-def test_a_hung_zenoh_session_does_not_hold_the_exit(tmp_path: Path) -> None:
+def test_an_internal_error_hands_the_aircraft_to_loiter(in_process: InProcess) -> None:
+    """Any exception in the loop: LOITER is commanded and confirmed, then the error propagates
+    (vl-onboard prints one line and exits 3). In-process, so that the fault can be injected."""
+    f = in_process
+    f.in_phase_1()
+
+    def broken(*a: object, **k: object) -> None:
+        raise ZeroDivisionError("injected")
+
+    assert f.d.core is not None
+    f.d.core.step = broken  # type: ignore[method-assign]
+    f.thread.join(15.0)
+    assert not f.thread.is_alive() and f.outcome and isinstance(f.outcome[0], ZeroDivisionError)
+    assert int(f.v.ap.mode) == PlaneMode.LOITER
+
+
+def test_a_hung_zenoh_session_does_not_hold_the_exit(in_process: InProcess) -> None:
     """Stopped in flight with a Zenoh session that never closes: LOITER is confirmed and run()
     returns within the LOITER window plus daemon.CLOSE_S, marking the daemon hung (vl-onboard
     then exits without joining Zenoh's threads). Before, the process hung for minutes."""
@@ -347,43 +367,26 @@ def test_a_hung_zenoh_session_does_not_hold_the_exit(tmp_path: Path) -> None:
     import time
 
     from onboard.adapters import daemon as dmod
-    from onboard.adapters.daemon import Daemon, DaemonConfig
-    from onboard.adapters.mavlink_link import LinkConfig
-    from protocol.shared.zenoh_session import ZenohSettings
 
-    base = free_ports(1)[0]
-    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, params=FAILSAFE))
+    f = in_process
+    f.in_phase_1()
+    peers = f.d.peers
+    assert peers is not None
     forever = threading.Event()
+    real_close = peers.close
+    peers.close = forever.wait  # type: ignore[method-assign]
     try:
-        conf = tmp_path / "zenoh.json5"
-        conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], []))
-        cfg = DaemonConfig(mission=load(MISSION), link=LinkConfig(f"tcp:127.0.0.1:{base}"),
-                           key=b"k" * 8 + bytes(range(24)), sysid=1, zenoh=ZenohSettings(config_file=str(conf)),
-                           log_dir=tmp_path / "logs")
-        stop = threading.Event()
-        d = Daemon(cfg, stop)
-        result: list[object] = []
-        th = threading.Thread(target=lambda: result.append(d.run()), daemon=True)
-        th.start()
-        v = h.swarm.vehicle(1)
-        wait_until(lambda: d.core is not None and d.core.manager.phase >= 1 and int(v.ap.mode) == PlaneMode.GUIDED,
-                   140 / SPEEDUP + 10, "GUIDED in phase 1",
-                   check=lambda: None if th.is_alive() else pytest.fail("daemon stopped"))
-        assert d.peers is not None
-        real_close = d.peers.close
-        d.peers.close = forever.wait  # type: ignore[method-assign]
         t0 = time.monotonic()
-        stop.set()
-        th.join(3.0 + dmod.CLOSE_S + 2.0)
+        f.stop.set()
+        f.thread.join(3.0 + dmod.CLOSE_S + 2.0)
         took = time.monotonic() - t0
-        assert not th.is_alive(), "run() did not return with Zenoh hung"
-        assert result == [0] and d.hung and took <= 3.0 + dmod.CLOSE_S + 1.0, took
-        assert int(v.ap.mode) == PlaneMode.LOITER
+        assert not f.thread.is_alive(), "run() did not return with Zenoh hung"
+        assert f.outcome == [0] and f.d.hung and took <= 3.0 + dmod.CLOSE_S + 1.0, took
+        assert int(f.v.ap.mode) == PlaneMode.LOITER
     finally:
         forever.set()
         with contextlib.suppress(Exception):  # the session may be half-closed by the test's hang
             real_close()
-        h.stop()
 
 
 def test_the_watchdog_ends_a_stuck_process() -> None:
@@ -406,9 +409,7 @@ def _second_daemon(f: Flight, tmp: Path, conf_connect: str) -> tuple[subprocess.
     conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{free_ports(1)[0]}"], [conf_connect]))
     logs = tmp / "logs2"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION),
-         "--mavlink", f"tcp:127.0.0.1:{f.h.swarm.vehicle(1).port}", "--sysid", "1", "--key-file", str(f.key),
-         "--zenoh-config", str(conf), "--log-dir", str(logs)],
+        vl_onboard(MISSION, f.h.swarm.vehicle(1).port, 1, f.key, conf, logs),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
     )

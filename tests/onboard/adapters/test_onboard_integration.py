@@ -13,14 +13,13 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import FAILSAFE, PAPER, ROOT, wait_until
+from support import FAILSAFE, PAPER, ROOT, vl_onboard, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd
@@ -60,9 +59,7 @@ class Team:
             others = [e for e in self.endpoints if e != self.endpoints[i]]
             conf.write_text(loopback_config_text([self.endpoints[i]], others))
             self.procs[sysid] = subprocess.Popen(
-                [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION), "--mavlink",
-                 f"tcp:127.0.0.1:{base + 10 * i}", "--sysid", str(sysid), "--key-file", str(self.key_file),
-                 "--zenoh-config", str(conf), "--log-dir", str(tmp / "logs")],
+                vl_onboard(MISSION, base + 10 * i, sysid, self.key_file, conf, tmp / "logs"),
                 stdout=(tmp / f"d{sysid}.out").open("w"), stderr=subprocess.STDOUT, env=env, cwd=ROOT,
             )
         gcs = tmp / "gcs.json5"

@@ -14,14 +14,13 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import FAILSAFE, PAPER, ROOT, wait_until
+from support import FAILSAFE, PAPER, ROOT, vl_onboard, wait_until
 
 from onboard.mission import load
 from protocol.commander import Commander
@@ -72,9 +71,7 @@ class Team:
             conf = tmp / f"zenoh-{sysid}.json5"
             conf.write_text(_config([ep[sysid - 1]], connect[sysid]))
             self.procs[sysid] = subprocess.Popen(
-                [sys.executable, "-m", "onboard.adapters.cli", "--mission", str(MISSION), "--mavlink",
-                 f"tcp:127.0.0.1:{base + 10 * (sysid - 1)}", "--sysid", str(sysid), "--key-file", str(key_file),
-                 "--zenoh-config", str(conf), "--log-dir", str(tmp / "logs")],
+                vl_onboard(MISSION, base + 10 * (sysid - 1), sysid, key_file, conf, tmp / "logs"),
                 stdout=(tmp / f"d{sysid}.out").open("w"), stderr=subprocess.STDOUT, env=env, cwd=ROOT,
             )
         gcs = tmp / "gcs.json5"
