@@ -12,15 +12,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test,gcs]'
 	touch $(STAMP)
 
-# Two passes: what runs without a process or a socket (the lockstep simulations are most of
-# it: deterministic, CPU only) on every core; then the real processes one at a time, since at
-# 10x their timing wants the cores to themselves. Both run whatever the first gives.
+# Three passes: what runs without a process or a socket (the lockstep simulations are most of
+# it: deterministic, CPU only) on every core; the real-process tests of one vehicle or one
+# session, mostly waiting on sockets and timers, on every core too; then the teams of real
+# processes flying at 10x (marked exclusive) and the ArduPlane tier one at a time, since their
+# timing wants the cores to themselves. All three run whatever the others give.
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q -n $(JOBS) --dist worksteal -m "not integration and not arduplane"; a=$$?; \
-	$(BIN)/python -m pytest -q -m "integration or arduplane"; b=$$?; \
-	test $$a -eq 0 -a $$b -eq 0
+	$(BIN)/python -m pytest -q -n $(JOBS) --dist worksteal -m "integration and not exclusive and not arduplane"; b=$$?; \
+	$(BIN)/python -m pytest -q -m "exclusive or arduplane"; c=$$?; \
+	test $$a -eq 0 -a $$b -eq 0 -a $$c -eq 0
 JOBS ?= 2
 
 # The edit-test loop, well under a minute: ruff, mypy and the unit tier (no process, no socket,

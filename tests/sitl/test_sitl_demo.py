@@ -15,7 +15,7 @@ from support import ROOT
 
 from sitl.ports import free_ports
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.exclusive]
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

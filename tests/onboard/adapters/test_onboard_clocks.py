@@ -84,6 +84,7 @@ def pair(tmp_path: Path) -> Iterator[Pair]:
 
 @pytest.mark.integration
 @pytest.mark.timeout(300)
+@pytest.mark.exclusive
 def test_clocks_three_seconds_apart_fly_as_one_team(pair: Pair) -> None:
     view = pair.view
 

@@ -102,6 +102,7 @@ def team(tmp_path: Path) -> Iterator[Team]:
         t.close()
 
 
+@pytest.mark.exclusive
 def test_three_daemons_fly_the_mission_to_phase_4(team: Team) -> None:
     m = team.mission
     ready = 4  # Flag.READY

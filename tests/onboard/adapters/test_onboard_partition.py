@@ -114,6 +114,7 @@ def team(tmp_path: Path) -> Iterator[Team]:
         t.close()
 
 
+@pytest.mark.exclusive
 def test_a_real_partition_is_ridden_out_and_healed(team: Team) -> None:
     ready = 4  # Flag.READY
     wait_until(lambda: len(team.states()) == N and all(
