@@ -15,8 +15,9 @@ Two ways to configure a session:
 The default endpoints follow :func:`loopback_endpoint`: agent ``k`` listens on
 ``tcp/127.0.0.1:<base+k>`` and connects to every team member's port.
 
-Every session, from a file or not, gets a Zenoh low-pass filter on ``vlswarm/**`` (unless its
-configuration has filters of its own): a put larger than :data:`MAX_PAYLOAD` bytes is dropped
+Every session, from a file or not, has Zenoh's shared-memory transport off (see
+:func:`make_config`) and a low-pass filter on ``vlswarm/**`` (unless its configuration has
+filters of its own): a put larger than :data:`MAX_PAYLOAD` bytes is dropped
 by Zenoh on ingress, before any Python code sees it. Our messages are at most 71 bytes; a flood
 of 1 MB payloads otherwise cost a Python callback each. A Zenoh too old to have the filter
 (before 1.3) runs without it, and the receivers' own size checks refuse (and count) them.
@@ -150,6 +151,11 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         raise
     except Exception as e:  # zenoh raises ZError for a bad file or value
         raise LinkError(f"invalid zenoh configuration: {zenoh_error_text(e)}") from None
+    # Zenoh's shared memory between processes on one host: our messages are at most 71 bytes, so
+    # it gains nothing, and a keyless local peer flooding 1 MB payloads made the receiver hold
+    # 21.6 MB of shared-memory buffers for good (3.2 MB without it: bench/hostile.py).
+    # Set over a configuration file's too: an agent's session carries only our messages.
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     _add_low_pass(conf)
     if settings.rate_limits:
         _add_rate_limits(conf, settings.rate_limits)

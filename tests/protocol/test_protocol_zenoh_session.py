@@ -26,6 +26,7 @@ def test_default_is_loopback_without_multicast() -> None:
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("mode")) == "peer"
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:20002"]
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False  # bench/hostile.py's memory
     assert loopback_endpoint(7) == "tcp/127.0.0.1:17407"
     assert loopback_settings(None, {1}).listen == ()  # a GCS only connects
 
@@ -37,10 +38,11 @@ def test_file_passed_through_with_overrides(tmp_path: Path) -> None:
       mode: "client",
       connect: { endpoints: ["tcp/127.0.0.1:7447"] },
       scouting: { multicast: { enabled: false } },
-      transport: { auth: { usrpwd: { user: "uav1", password: "secret" } } },
+      transport: { auth: { usrpwd: { user: "uav1", password: "secret" } }, shared_memory: { enabled: true } },
     }""")
     conf = make_config(ZenohSettings(config_file=str(f)))
     assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False  # forced off, even so
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "uav1"
     conf = make_config(ZenohSettings(config_file=str(f), mode="peer",
