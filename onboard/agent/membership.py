@@ -137,7 +137,13 @@ class Membership:
             # The epoch's known members: those of the last team that take this agent in, so that
             # a joiner that takes the epoch from the team does not make itself known by it.
             takes_me = {s for s, m in zip(ids, team_masks, strict=True) if int(m) & me or int(m) == -1}
-            self.known = frozenset(prev & takes_me) | {self.sysid}
+            # An agent without a team of its own yet (a daemon restarted in flight, a joiner
+            # launched after the go) knows only what its peers publish: those that take it in.
+            # A restarted member is still in their teams (a ghost, within hold_s); a joiner in none.
+            fresh = not self.team
+            self.known = frozenset((frozenset(ids) if fresh else prev) & takes_me) | {self.sysid}
+            if fresh:  # its last team is the one that holds it: not members "heard again" (rejoin_m)
+                prev = self.known
             self.epoch = epoch
         known = self.known
         # A member still in the last epoch follows this one within a tick (the peer rule).

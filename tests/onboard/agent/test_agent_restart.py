@@ -27,11 +27,12 @@ def _own(m, t: float, mode: int) -> OwnState:
                     airspeed=15.0, mode=mode, armed=True)
 
 
-def _peer(m, sysid: int, phase: int, epoch: int) -> PeerState:
+def _peer(m, sysid: int, phase: int, epoch: int, team: int | None = None) -> PeerState:
     c = m.waiting.center
     a = 2.0 * math.pi * sysid / 3
     pos = (c.east + m.waiting.R0 * math.cos(a), c.north + m.waiting.R0 * math.sin(a), m.altitude_of(sysid))
-    return PeerState(sysid, Kinematics(pos, (-15.0 * math.sin(a), 15.0 * math.cos(a), 0.0)), phase, epoch, 0, 0.1)
+    return PeerState(sysid, Kinematics(pos, (-15.0 * math.sin(a), 15.0 * math.cos(a), 0.0)), phase, epoch, 0, 0.1,
+                     team, None if team is None else 0b111)
 
 
 def _mode(a) -> int | None:
@@ -77,3 +78,23 @@ def test_on_the_ground_the_take_off_starts_at_once(mission):
     tick = core.step(0.0, own, [])
     assert core.sequencer.state == TakeoffState.TAKEOFF
     assert any(_mode(a) == PlaneMode.TAKEOFF for a in tick.actions)
+
+
+@pytest.mark.parametrize("team_mask,n_flown", [(0b111, 3), (0b110, 1)])
+def test_restarted_in_flight_it_rejoins_the_team_that_still_holds_it(mission, team_mask, n_flown):
+    """Its peers still count it (a ghost within the hold-off): it flies in their formation at
+    once. Dropped by them (or a joiner, never in their team): it holds outside it, alone."""
+    core = AgentCore(mission, 1)
+    peers = [_peer(mission, s, Phase.FORMATION, 2, team_mask) for s in (2, 3)]
+    mode = PlaneMode.LOITER
+    slot = _peer(mission, 1, Phase.FORMATION, 2).kin  # where it flew in the formation
+    for i in range(30):
+        t = 100.0 + 0.1 * i
+        own = OwnState(t=t, pos=slot.pos, vel=slot.vel, airspeed=15.0, mode=mode, armed=True)
+        tick = core.step(t, own, peers)
+        if any(_mode(a) == PlaneMode.GUIDED for a in tick.actions):
+            mode = PlaneMode.GUIDED
+    d = tick.decision
+    assert core.manager.phase == Phase.FORMATION and core.manager.epoch == 2
+    assert n_flown == d.setting.N
+    assert d.setting.holding == (n_flown == 1)
