@@ -1,4 +1,4 @@
-"""The fault matrix (issue 12): every fault in phases 1-4 on the lockstep simulator, with its figures.
+"""The fault matrix: every fault in phases 1-4 on the lockstep simulator, with its figures.
 
 Columns: when the fault starts (s), how the flight ended (completed, or held: a lone survivor
 circling under safety.lone = "hold"), the largest excursion from the mission area (m, bound 60),

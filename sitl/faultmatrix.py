@@ -1,4 +1,4 @@
-"""The fault matrix of issue 12: every fault in every phase, on the lockstep simulator.
+"""The fault matrix: every fault in every phase, on the lockstep simulator.
 
 Each cell flies the paper mission (deterministic for seed 0) with one fault 30 s into a phase of
 the undisturbed flight (mid-phase if that phase is shorter), and is judged from the truth:

@@ -22,7 +22,7 @@ import pytest
 from support import FAILSAFE, PAPER, ROOT, vl_onboard, wait_until
 
 from onboard.mission import load
-from protocol.ardupilot import MavCmd
+from protocol.ardupilot import MavCmd, PlaneMode
 from protocol.commander import Commander
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
@@ -51,17 +51,10 @@ class Team:
         write_key_file(self.key_file)
         zports = free_ports(N)
         self.endpoints = [f"tcp/127.0.0.1:{p}" for p in zports]
+        self.base = base
         self.procs: dict[int, subprocess.Popen] = {}
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        for i in range(N):
-            sysid = i + 1
-            conf = tmp / f"zenoh-{sysid}.json5"
-            others = [e for e in self.endpoints if e != self.endpoints[i]]
-            conf.write_text(loopback_config_text([self.endpoints[i]], others))
-            self.procs[sysid] = subprocess.Popen(
-                vl_onboard(MISSION, base + 10 * i, sysid, self.key_file, conf, tmp / "logs"),
-                stdout=(tmp / f"d{sysid}.out").open("w"), stderr=subprocess.STDOUT, env=env, cwd=ROOT,
-            )
+        for sysid in range(1, N + 1):
+            self.start(sysid)
         gcs = tmp / "gcs.json5"
         gcs.write_text(loopback_config_text([], self.endpoints))
         self.session = open_session(ZenohSettings(config_file=str(gcs)))
@@ -70,6 +63,19 @@ class Team:
                              clock=self._swarm_time,
                              freshness=FreshnessConfig(stale_ms=10**9, future_ms=10**9))
         self.cmd.__enter__()
+
+    def start(self, sysid: int, run: int = 0) -> None:
+        """vl-onboard for ``sysid``, as an operator starts it (again: ``run`` > 0, logs of its own)."""
+        i = sysid - 1
+        conf = self.tmp / f"zenoh-{sysid}.json5"
+        others = [e for e in self.endpoints if e != self.endpoints[i]]
+        conf.write_text(loopback_config_text([self.endpoints[i]], others))
+        logs = self.tmp / ("logs" if run == 0 else f"logs-run{run}")
+        out = self.tmp / (f"d{sysid}.out" if run == 0 else f"d{sysid}-run{run}.out")
+        self.procs[sysid] = subprocess.Popen(
+            vl_onboard(MISSION, self.base + 10 * i, sysid, self.key_file, conf, logs),
+            stdout=out.open("w"), stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"), cwd=ROOT,
+        )
 
     def _swarm_time(self) -> float:
         ts = [s.time_ms * 1e-3 for s in self.cmd.states().values()]
@@ -162,3 +168,47 @@ def test_three_daemons_fly_the_mission_to_phase_4(team: Team) -> None:
     assert p95 <= 2.0, f"phase-4 pair error p95 {p95:.2f} m"
     assert min(seps) >= m.safety.min_separation
     assert math.isfinite(p95)
+
+
+@pytest.mark.exclusive
+def test_a_daemon_killed_and_restarted_in_flight_rejoins_without_phase_0(team: Team) -> None:
+    """Issue 11 item 7 with real processes: the restarted daemon takes GUIDED where the aircraft
+    is and the team's phase and epoch from its peers' states; no WP0 leg, no take-off."""
+    ready = 4  # Flag.READY
+    wait_until(lambda: len(team.phases()) == N and all(
+        s.phase == 1 and s.flags & ready for s in team.cmd.states().values()),
+        timeout=600 / SPEEDUP + 60, what="every agent ready in phase 1", check=team.alive)
+    res = team.cmd.send(CommandCode.GO, range(1, N + 1), timeout=10.0)
+    assert not res.missing
+    wait_until(lambda: all(p >= 3 for p in team.phases().values()), timeout=600 / SPEEDUP + 60,
+               what="every agent in phase 3", check=team.alive)
+    v = team.swarm.vehicle(2)
+    epoch = team.cmd.states()[1].epoch
+    before = dict(v.stats.commands)
+    team.procs[2].kill()  # no LOITER, no goodbye: the aircraft flies on its last GUIDED setpoints
+    team.procs[2].wait(timeout=10)
+    killed_at, seq = team.swarm.now, team.cmd.states()[2].seq
+    team.start(2, run=1)
+
+    def rejoined() -> bool:
+        s = team.cmd.states().get(2)
+        return s is not None and s.seq < seq and s.epoch == epoch and s.phase >= 3
+    wait_until(rejoined, timeout=30, what="the restarted daemon in the team's phase and epoch", check=team.alive)
+    back_after = team.swarm.now - killed_at
+    # Its start-up (Zenoh, preflight, the twin check) and a few ticks: about 10-20 s of the
+    # swarm's time at 10x (1-2 s of wall time).
+    assert back_after <= 40.0, f"back in the team's phase {back_after:.1f} s after the kill"
+    wait_until(lambda: all(p == 4 for p in team.phases().values()) and team.cmd.states()[2].seq < seq,
+               timeout=900 / SPEEDUP + 60, what="every agent in phase 4 with the restarted daemon",
+               check=team.alive)
+    sent = {c: n - before.get(c, 0) for c, n in v.stats.commands.items() if n != before.get(c, 0)}
+    # Not through Phase 0 again: no take-off, no arming, no WP0 leg; GUIDED asked once or twice.
+    assert MavCmd.DO_REPOSITION not in sent and MavCmd.COMPONENT_ARM_DISARM not in sent, sent
+    assert 1 <= sent.get(MavCmd.DO_SET_MODE, 0) <= 3, sent
+    assert team.swarm.autopilots[1].mode == PlaneMode.GUIDED  # flying the team's law
+    for p in team.procs.values():
+        p.send_signal(signal.SIGTERM)
+    assert team.procs[2].wait(timeout=20) == 0
+    summary = json.loads((team.tmp / "logs-run1" / "daemon-2.json").read_text())
+    phases = [p for p, _ in summary["phases"]]
+    assert 1 not in phases and 2 not in phases and phases[-1] == 4, summary["phases"]
