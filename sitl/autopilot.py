@@ -213,7 +213,7 @@ class Autopilot:
         self.model = FixedWingModel(
             home_lat=home[0], home_lon=home[1], home_alt=home[2],
             params=model or ModelParams(), wind_north=wind_ne[0], wind_east=wind_ne[1],
-            gps_sigma=gps_sigma, rng=rng,
+            gps_sigma=gps_sigma, rng=rng, swing_seed=sysid if seed is None else seed,
         )
         st = self.model.state
         st.north, st.east = offset_ne

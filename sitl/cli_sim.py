@@ -42,9 +42,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--outage", type=_wrap(parse_outage), action="append", default=[], metavar="T1-T2",
                    help="no agent hears any other from T1 to T2")
     p.add_argument("--no-auto-go", action="store_true", help="do not give the operator's go")
-    p.add_argument("--airframe", choices=("arduplane", "slip", "ideal"), default="arduplane",
+    p.add_argument("--airframe", choices=("arduplane", "slip", "porpoise", "ideal"), default="arduplane",
                    help="the stub fitted to ArduPlane SITL (default), the same with ArduPlane's sideslip in "
-                        "rolls, or the ideal coordinated airframe")
+                        "rolls, the same with ArduPlane's TECS porpoising (a formation as loose as "
+                        "ArduPlane's), or the ideal coordinated airframe")
     p.add_argument("--max-time", type=_wrap(_nonneg), default=1500.0, metavar="S", help="simulated limit")
     p.add_argument("--out", required=True, metavar="DIR", help="where report.json and truth.csv go")
 

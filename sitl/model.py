@@ -16,6 +16,10 @@ control problems a real fixed-wing has:
   ``V²/(0.72·g·tan bank)``);
 * the climb rate follows its command with a short lag and is clamped to
   ``[-sink_max, climb_max]``;
+* optionally (:func:`porpoising_params`), under a speed demand that moves against the airspeed at
+  every tick (the formation law's), the pitch porpoises as ArduPlane's TECS does: a seeded 0.8 Hz
+  swing of the vertical speed, the height and the airspeed, whose load factor swings the turn
+  rate in a bank (``porpoise_*``);
 * the ground velocity is the air velocity plus a constant wind;
 * GPS fixes carry white Gaussian noise drawn from a seeded :class:`numpy.random.Generator`.
 """
@@ -81,9 +85,35 @@ class ModelParams:
     # (GUIDED_CHANGE_HEADING) is not tuned for it yet.
     sideslip_gain: float = 0.0  # s
     sideslip_tau: float = 0.12  # s
+    # Porpoising: ArduPlane SITL's TECS/pitch loop at 15 m/s, fed a speed demand that changes at
+    # every 10 Hz tick (the formation law's), falls into a limit cycle at 0.77-0.89 Hz: pitch
+    # ±13 deg, vertical speed ±3.2 m/s, airspeed ±0.9 m/s, height ±0.8 m. In a bank that swing of
+    # the load factor (±1.6 g) swings the turn rate by ±20-25 deg/s, each aircraft at its own
+    # phase: the heading offsets it leaves at every turn are what loosens ArduPlane's formation
+    # (phase-4 p95 1.8-2.4 m). A smooth demand (the circles of phases 1-2) leaves it at ±1-2 deg.
+    # Modelled by its envelope, driven as TECS is: by how the speed error it is handed moves
+    # from one demand to the next. The formation law's velocity feedback asks against the airspeed
+    # and moves that error at every tick (its airspeed demand jumped by 0.29-0.35 m/s rms per tick
+    # in ArduPlane's phases 3-4); a demand that follows the airspeed (the circles of phases 1-2,
+    # 0.04-0.14) hands TECS the same, small error each time, and a speed step one jump (no cycle
+    # seen in ArduPlane's speed steps). Each jump counts at most porpoise_step; the rms per
+    # porpoise_tick over porpoise_tau takes the amplitude from 0 at porpoise_quiet to
+    # porpoise_climb at porpoise_loud. Off (0) by default (porpoising_params): the lockstep tests
+    # and the fault matrix are judged on the calm airframe.
+    porpoise_climb: float = 0.0  # m/s, amplitude of the vertical speed swing (PORPOISE_CLIMB)
+    porpoise_hz: float = 0.83  # Hz, the mean of the cycle's frequency
+    porpoise_hz_spread: float = 0.06  # Hz: each aircraft's frequency within ± this of the mean
+    porpoise_walk: float = 0.5  # rad/sqrt(s), random walk of the phase (the cycle is no clock)
+    porpoise_speed: float = 2.0  # airspeed swing per the height swing's g·h/V (throttle adds to pitch)
+    porpoise_quiet: float = 0.1  # m/s, rms jump of the speed error per tick: no swing below
+    porpoise_loud: float = 0.25  # m/s rms per tick: the full swing above
+    porpoise_step: float = 0.5  # m/s: the most one jump counts
+    porpoise_tick: float = 0.1  # s: the demand's nominal update period (the daemon's 10 Hz)
+    porpoise_tau: float = 4.0  # s, the activity's and the envelope's time constant
 
 
 SLIP_GAIN = 0.21  # s: ArduPlane SITL's sideslip per roll rate (ModelParams.sideslip_gain)
+PORPOISE_CLIMB = 3.2  # m/s: ArduPlane SITL's vertical speed swing (ModelParams.porpoise_climb)
 
 
 def slipping_params() -> ModelParams:
@@ -92,12 +122,19 @@ def slipping_params() -> ModelParams:
     return ModelParams(sideslip_gain=SLIP_GAIN)
 
 
+def porpoising_params() -> ModelParams:
+    """The fitted airframe with ArduPlane SITL's TECS porpoising under the formation law's speed
+    demands (docs/design.md): the one whose formation is as loose as ArduPlane's (phase-4 p95
+    1.2-2.2 m on examples/paper.toml against ArduPlane's 1.8-2.4; 0.2 without it)."""
+    return ModelParams(porpoise_climb=PORPOISE_CLIMB)
+
+
 def ideal_params() -> ModelParams:
     """The ideal airframe the stub was before it was fitted to ArduPlane: a coordinated turn,
     the bank slewing straight to its command, a first-order airspeed with no height traded.
     For tests of the laws themselves (the wind handling), apart from ArduPlane's limits."""
     return ModelParams(turn_efficiency=1.0, roll_omega=0.0, roll_delay=0.0, airspeed_omega=0.0,
-                       energy_exchange=0.0)
+                       energy_exchange=0.0, porpoise_climb=0.0)
 
 
 @dataclass(slots=True)
@@ -115,6 +152,13 @@ class ModelState:
     airspeed: float = 0.0  # m/s
     vz_up: float = 0.0  # m/s, positive up: the climb the altitude loop is flying
     vz_true: float = 0.0  # m/s, the actual vertical speed: vz_up less the energy exchange
+    # The porpoising swing (ModelParams.porpoise_*): its amplitude (m/s of vertical speed), phase
+    # (rad), the jumps of the speed error driving it (m²/s², squared and summed, decaying), its
+    # share of `airspeed` (m/s).
+    swing_amp: float = 0.0
+    swing_phase: float = 0.0
+    swing_drive: float = 0.0
+    swing_v: float = 0.0
     on_ground: bool = True
 
 
@@ -146,6 +190,7 @@ class FixedWingModel:
     wind_east: float = 0.0
     gps_sigma: float = 0.0
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    swing_seed: int = 0  # seeds the porpoising swing's frequency and phase (not the GPS noise's draws)
     state: ModelState = field(default_factory=ModelState)
     cmd: ModelCommand = field(default_factory=ModelCommand)
 
@@ -155,6 +200,13 @@ class FixedWingModel:
         self._t = 0.0  # s of model time: the clock of the roll dead time
         self._bank_queue: deque[tuple[float, float]] = deque()  # (time, bank command)
         self._bank_out = 0.0
+        # Each aircraft's own cycle: ArduPlane's three ran at 0.77, 0.82 and 0.86 Hz.
+        self._swing_rng = np.random.default_rng([0x5EED, self.swing_seed])
+        spread = self.params.porpoise_hz_spread
+        self._swing_hz = self.params.porpoise_hz + float(self._swing_rng.uniform(-spread, spread))
+        self.state.swing_phase = float(self._swing_rng.uniform(0.0, 2.0 * math.pi))
+        self._last_demand: float | None = None  # the airspeed demand last seen, and its speed error
+        self._last_err = 0.0
 
     def _delayed_bank(self, b_cmd: float, dt: float) -> float:
         """The bank command given ``roll_delay`` seconds ago."""
@@ -180,7 +232,7 @@ class FixedWingModel:
         v_min, v_max, climb_max, sink_max = p.airspeed_min, p.airspeed_max, p.climb_max, p.sink_max
         throttle = c.throttle
         v_cmd = min(max(c.airspeed, v_min), v_max) if throttle else v_min
-        v = s.airspeed
+        v = s.airspeed - s.swing_v  # the speed TECS holds: the porpoising swing rides on it
         if p.airspeed_omega > 0.0:
             # TECS-like: second order, acceleration bounded (semi-implicit Euler: stable for
             # the lockstep simulator's 0.02 s steps).
@@ -227,26 +279,65 @@ class FixedWingModel:
         if exchange < 0.0 and vz_cmd < -1.0:
             exchange = 0.0
         vz_h = vz - exchange
-        # Turn: psi_dot = eff g tan(phi) / V (eff = 1: coordinated).
-        heading = (s.heading + p.turn_efficiency * G * math.tan(bank) / v * dt) % (2.0 * math.pi)
+        # The porpoising swing: its vertical speed adds to the climb, its vertical acceleration to
+        # the lift (so to the turn rate in a bank), the height it trades to the airspeed.
+        load = G
+        v_true = v
+        if p.porpoise_climb > 0.0:
+            w_swing, a_swing, v_swing = self._swing(c, dt)
+            vz_h += w_swing
+            load += a_swing
+            v_true = max(v + v_swing, 1.0)
+            s.swing_v = v_true - v
+        # Turn: psi_dot = eff n g tan(phi) / V (eff = 1: coordinated; n = 1 but in the swing).
+        heading = (s.heading + p.turn_efficiency * load * math.tan(bank) / v_true * dt) % (2.0 * math.pi)
         beta = s.beta
         if p.sideslip_gain > 0.0:
             roll_rate = (bank - s.bank) / dt
             beta += (-p.sideslip_gain * roll_rate - beta) * (1.0 - math.exp(-dt / p.sideslip_tau))
             s.beta = beta
         # Horizontal airspeed is V cos(gamma), along heading + beta; ground velocity adds the wind.
-        v_h = math.sqrt(max(v**2 - vz_h**2, 0.0))
+        v_h = math.sqrt(max(v_true**2 - vz_h**2, 0.0))
         s.north += (v_h * math.cos(heading + beta) + self.wind_north) * dt
         s.east += (v_h * math.sin(heading + beta) + self.wind_east) * dt
         alt = s.alt + vz_h * dt
-        s.airspeed, s.bank, s.vz_up, s.heading, s.alt = v, bank, vz, heading, alt
+        s.airspeed, s.bank, s.vz_up, s.heading, s.alt = v_true, bank, vz, heading, alt
         s.vz_true = vz_h
         if alt <= self.home_alt:  # touched the ground (crash or glide to the ground)
             s.alt = self.home_alt
             s.on_ground = True
             s.airspeed = 0.0
             s.vz_up = s.vz_true = s.accel = s.bank_rate = s.beta = 0.0
-            s.bank = 0.0
+            s.bank = s.swing_amp = s.swing_drive = s.swing_v = 0.0
+
+    def _swing(self, c: ModelCommand, dt: float) -> tuple[float, float, float]:
+        """Advance the porpoising swing: (vertical speed m/s, vertical acceleration m/s², airspeed
+        m/s) it adds now. Its envelope follows the speed demand's activity; the full-throttle
+        take-off climb, or the engine off, is no TECS speed loop and lets it die out."""
+        p, s = self.params, self.state
+        decay = math.exp(-dt / p.porpoise_tau)
+        s.swing_drive *= decay
+        if c.airspeed != self._last_demand:  # a new demand: the speed error it hands TECS
+            err = c.airspeed - s.airspeed  # the swing included
+            if self._last_demand is not None:
+                jump = min(max(err - self._last_err, -p.porpoise_step), p.porpoise_step)
+                s.swing_drive += jump * jump
+            self._last_demand, self._last_err = c.airspeed, err
+        target = 0.0
+        if c.throttle and not c.takeoff:
+            # The rms jump per tick: a steady jitter of x per tick holds drive at x²·tau/tick.
+            x = math.sqrt(s.swing_drive * p.porpoise_tick / p.porpoise_tau)
+            span = max(p.porpoise_loud - p.porpoise_quiet, 1e-6)
+            target = p.porpoise_climb * min(max((x - p.porpoise_quiet) / span, 0.0), 1.0)
+        s.swing_amp = target + (s.swing_amp - target) * decay
+        omega = 2.0 * math.pi * self._swing_hz
+        s.swing_phase = (s.swing_phase + omega * dt
+                         + p.porpoise_walk * math.sqrt(dt) * float(self._swing_rng.normal())) % (2.0 * math.pi)
+        amp, ph = s.swing_amp, s.swing_phase
+        # Height swing -amp/omega·cos(ph), paid (porpoise_speed times over) by the airspeed.
+        v_ref = max(s.airspeed - s.swing_v, 1.0)
+        v_swing = p.porpoise_speed * G * amp * math.cos(ph) / (omega * v_ref)
+        return amp * math.sin(ph), amp * omega * math.cos(ph), v_swing
 
     def _step_ground(self, dt: float) -> None:
         """Ground roll along the heading; lift-off at airspeed_min with throttle and climb."""

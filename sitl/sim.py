@@ -22,14 +22,14 @@ from protocol.epochs import fresh_epoch
 from protocol.readiness import ready_for_go
 from sitl.autopilot import Autopilot
 from sitl.links import LinkPlan
-from sitl.model import ModelParams, ideal_params, slipping_params, wind_components
+from sitl.model import ModelParams, ideal_params, porpoising_params, slipping_params, wind_components
 from sitl.report import FlightRecord
 
 TICK = 0.1  # s, the daemon's 10 Hz loop
 
 
 # SimConfig.airframe -> the stub's airframe.
-AIRFRAMES = {"arduplane": ModelParams, "slip": slipping_params, "ideal": ideal_params}
+AIRFRAMES = {"arduplane": ModelParams, "slip": slipping_params, "porpoise": porpoising_params, "ideal": ideal_params}
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,7 +49,8 @@ class SimConfig:
     tail_s: float = 10.0  # flown after the route is complete
     hold_s: float = 120.0  # flown with every live agent alone and holding (safety.lone = "hold")
     # The stub fitted to ArduPlane SITL, "slip" the same with ArduPlane's sideslip in rolls
-    # (sitl.model.slipping_params), or "ideal" (sitl.model.ideal_params).
+    # (sitl.model.slipping_params), "porpoise" with ArduPlane's TECS porpoising, whose formation
+    # is as loose as ArduPlane's (sitl.model.porpoising_params), or "ideal" (sitl.model.ideal_params).
     airframe: str = "arduplane"
     links: LinkPlan = field(default_factory=LinkPlan)  # the peer bus's link faults (sitl/links.py)
     membership: Rules | None = None  # the agreed-team rules (onboard/agent/membership.py); None: the default

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sitl.model import FixedWingModel, G, ModelParams, turn_radius, wind_components
+from sitl.model import FixedWingModel, G, ModelParams, porpoising_params, turn_radius, wind_components
 
 
 def airborne(**kw) -> FixedWingModel:
@@ -167,3 +167,58 @@ def test_geodetic_round_trip() -> None:
     n, e = m.local(lat, lon)
     assert (n, e) == pytest.approx((1000.0, -500.0), abs=1e-3)
     assert lat > 43.0 and lon < 1.0
+
+
+def _fly_porpoise(params: ModelParams, jitter: float, bank_deg: float = 0.0, seconds: float = 60.0,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """15 m/s, the speed demand re-set every 0.1 s tick as the formation law sets it: about the
+    airspeed, ± ``jitter`` against it (0: the demand follows the airspeed, as on the circles of
+    phases 1-2). Returns the vertical speed, airspeed and heading rate (rad/s) sampled at 50 Hz
+    after the first 20 s."""
+    m = airborne(params=params, swing_seed=1)
+    m.state.airspeed = m.cmd.airspeed = 15.0
+    m.cmd.bank = math.radians(bank_deg)
+    vz, v, rate = [], [], []
+    for k in range(int(seconds / 0.02)):
+        if k % 5 == 0:
+            sign = 1.0 if (k // 5) % 2 else -1.0
+            m.cmd.airspeed = (15.0 + sign * jitter) if jitter else m.state.airspeed
+        h0 = m.state.heading
+        m.step(0.02)
+        if k * 0.02 >= 20.0:
+            vz.append(m.state.vz_true)
+            v.append(m.state.airspeed)
+            rate.append(((m.state.heading - h0 + math.pi) % (2 * math.pi) - math.pi) / 0.02)
+    return np.array(vz), np.array(v), np.array(rate)
+
+
+def test_porpoising_as_arduplane() -> None:
+    """ArduPlane SITL at 15 m/s under the formation law's speed demands (phase 4 of
+    examples/paper.toml, /tmp/ap/H1's dataflash logs): a 0.77-0.89 Hz pitch cycle, vertical speed
+    2.1-2.4 m/s rms, airspeed ±0.6 m/s rms; in a 25 deg bank the load factor's swing swings the
+    turn rate by ±20-25 deg/s. The default (calm) airframe has none of it."""
+    vz, v, _ = _fly_porpoise(porpoising_params(), jitter=1.0)
+    assert float(np.std(vz)) == pytest.approx(2.26, abs=0.25)
+    assert 0.45 < float(np.std(v)) < 0.95
+    ups = np.count_nonzero((vz[:-1] < 0.0) & (vz[1:] >= 0.0))  # upward zero crossings in 40 s
+    assert 0.7 < ups / 40.0 < 1.0  # Hz
+    _, _, rate = _fly_porpoise(porpoising_params(), jitter=1.0, bank_deg=25.0)
+    assert math.degrees(float(np.std(rate))) > 10.0
+    assert math.degrees(float(np.mean(rate))) == pytest.approx(12.5, abs=1.5)  # the mean turn is kept
+    vz, v, rate = _fly_porpoise(ModelParams(), jitter=1.0, bank_deg=25.0)
+    assert float(np.std(vz)) < 0.1
+    assert math.degrees(float(np.std(rate))) < 0.5
+
+
+def test_no_porpoising_while_the_demand_follows_the_airspeed() -> None:
+    """ArduPlane's circles of phases 1-2 (the demand about the airspeed): vertical speed
+    0.1-0.4 m/s rms. A demand that follows the airspeed never starts the cycle."""
+    vz, _, _ = _fly_porpoise(porpoising_params(), jitter=0.0, bank_deg=25.0)
+    assert float(np.std(vz)) < 0.05
+
+
+def test_porpoising_is_seeded() -> None:
+    """The swing's draws are its own: the same seed flies the same swing (lockstep runs repeat)."""
+    a = _fly_porpoise(porpoising_params(), jitter=1.0, seconds=30.0)[0]
+    b = _fly_porpoise(porpoising_params(), jitter=1.0, seconds=30.0)[0]
+    assert np.array_equal(a, b)
