@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import FAILSAFE, PAPER, ROOT, vl_onboard, wait_until
+from support import PAPER, ROOT, vl_onboard, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd, PlaneMode
@@ -28,6 +28,7 @@ from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
 from protocol.messages import AckResult, CommandCode
 from protocol.shared.zenoh_session import ZenohSettings, loopback_config_text, open_session
+from sitl.arduplane import failsafe_params
 from sitl.mavlink_server import Swarm, start_in_thread
 from sitl.ports import free_ports
 from sitl.truth import TruthRecorder
@@ -40,12 +41,13 @@ N = 3
 
 
 class Team:
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, speedup: float = SPEEDUP) -> None:
         self.tmp = tmp
+        self.speedup = speedup
         self.mission = load(MISSION)
         base = free_ports(N, step=10)[0]
         self.truth = TruthRecorder()
-        self.swarm = Swarm(N, base_port=base, speedup=SPEEDUP, truth=self.truth, params=FAILSAFE)
+        self.swarm = Swarm(N, base_port=base, speedup=speedup, truth=self.truth, params=failsafe_params(speedup))
         self.thread = start_in_thread(self.swarm)
         self.key_file = tmp / "swarm.key"
         write_key_file(self.key_file)
@@ -170,17 +172,30 @@ def test_three_daemons_fly_the_mission_to_phase_4(team: Team) -> None:
     assert math.isfinite(p95)
 
 
+@pytest.fixture
+def team5(tmp_path: Path) -> Iterator[Team]:
+    """The team at 5x: a daemon's restart (Python, Zenoh, the preflight, 1.5 s listening for a
+    twin: about 4.5 s of wall time) then takes 23 s of the swarm's time, within the 45 s its
+    peers keep a silent member's slot (at 10x it took 47 s and the peers had dropped it)."""
+    t = Team(tmp_path, speedup=5.0)
+    try:
+        yield t
+    finally:
+        t.close()
+
+
 @pytest.mark.exclusive
-def test_a_daemon_killed_and_restarted_in_flight_rejoins_without_phase_0(team: Team) -> None:
-    """Issue 11 item 7 with real processes: the restarted daemon takes GUIDED where the aircraft
-    is and the team's phase and epoch from its peers' states; no WP0 leg, no take-off."""
+def test_a_daemon_killed_and_restarted_in_flight_rejoins_without_phase_0(team5: Team) -> None:
+    """A restart in flight: the restarted daemon takes GUIDED where the aircraft is and the
+    team's phase and epoch from its peers' states; no WP0 leg, no take-off."""
+    team, speedup = team5, team5.speedup
     ready = 4  # Flag.READY
     wait_until(lambda: len(team.phases()) == N and all(
         s.phase == 1 and s.flags & ready for s in team.cmd.states().values()),
-        timeout=600 / SPEEDUP + 60, what="every agent ready in phase 1", check=team.alive)
+        timeout=600 / speedup + 60, what="every agent ready in phase 1", check=team.alive)
     res = team.cmd.send(CommandCode.GO, range(1, N + 1), timeout=10.0)
     assert not res.missing
-    wait_until(lambda: all(p >= 3 for p in team.phases().values()), timeout=600 / SPEEDUP + 60,
+    wait_until(lambda: all(p >= 3 for p in team.phases().values()), timeout=600 / speedup + 60,
                what="every agent in phase 3", check=team.alive)
     v = team.swarm.vehicle(2)
     epoch = team.cmd.states()[1].epoch
@@ -195,16 +210,19 @@ def test_a_daemon_killed_and_restarted_in_flight_rejoins_without_phase_0(team: T
         return s is not None and s.seq < seq and s.epoch == epoch and s.phase >= 3
     wait_until(rejoined, timeout=30, what="the restarted daemon in the team's phase and epoch", check=team.alive)
     back_after = team.swarm.now - killed_at
-    # Its start-up (Zenoh, preflight, the twin check) and a few ticks: about 10-20 s of the
-    # swarm's time at 10x (1-2 s of wall time).
+    # Its start-up and a few ticks, within the peers' hold-off (45 s): in their formation again.
     assert back_after <= 40.0, f"back in the team's phase {back_after:.1f} s after the kill"
+    wait_until(lambda: team.cmd.states()[2].team == 0b111, timeout=10, what="its team mask the whole team",
+               check=team.alive)
     wait_until(lambda: all(p == 4 for p in team.phases().values()) and team.cmd.states()[2].seq < seq,
-               timeout=900 / SPEEDUP + 60, what="every agent in phase 4 with the restarted daemon",
+               timeout=900 / speedup + 60, what="every agent in phase 4 with the restarted daemon",
                check=team.alive)
     sent = {c: n - before.get(c, 0) for c, n in v.stats.commands.items() if n != before.get(c, 0)}
-    # Not through Phase 0 again: no take-off, no arming, no WP0 leg; GUIDED asked once or twice.
+    # Not through Phase 0 again: no take-off, no arming, no WP0 leg; GUIDED asked at most a few
+    # times (not at all when the aircraft was still in it), the rest GUIDED setpoints and streams.
     assert MavCmd.DO_REPOSITION not in sent and MavCmd.COMPONENT_ARM_DISARM not in sent, sent
-    assert 1 <= sent.get(MavCmd.DO_SET_MODE, 0) <= 3, sent
+    assert sent.get(MavCmd.DO_SET_MODE, 0) <= 3, sent
+    assert sent.get(MavCmd.GUIDED_CHANGE_SPEED, 0) > 10, sent
     assert team.swarm.autopilots[1].mode == PlaneMode.GUIDED  # flying the team's law
     for p in team.procs.values():
         p.send_signal(signal.SIGTERM)
