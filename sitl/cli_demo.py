@@ -48,6 +48,7 @@ from sitl.arduplane import (
 )
 from sitl.cli_vehicles import _count, _port, _positive
 from sitl.hostile import HostilePeer
+from sitl.model import AIRFRAME_HELP, AIRFRAMES
 from sitl.report import record_from_logs
 from sitl.truth import TruthRecorder
 
@@ -73,6 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add a hostile peer: garbage, forged and replayed messages, a forged go")
     p.add_argument("--wind", default=None, metavar="SPEED,DIR", help="passed to the vehicles")
     p.add_argument("--gps-noise", default=None, metavar="SIGMA", help="passed to the vehicles")
+    p.add_argument("--airframe", choices=tuple(AIRFRAMES), default="arduplane",
+                   help="the stub vehicles' airframe (not with --arduplane): " + AIRFRAME_HELP)
     p.add_argument("--timeout", type=_positive, default=1500.0, metavar="S",
                    help="give up after S simulated seconds (default 1500)")
 
@@ -180,6 +183,7 @@ class Demo:
                 veh += ["--wind", a.wind]
             if a.gps_noise:
                 veh += ["--gps-noise", a.gps_noise]
+            veh += ["--airframe", a.airframe]
             self._spawn("vehicles", veh)
         for k in range(1, n + 1):
             self._spawn(f"onboard-{k}", [
@@ -297,6 +301,9 @@ class Demo:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.arduplane and args.airframe != "arduplane":
+        print(f"vl-sitl demo: --airframe {args.airframe} is the stub's: ArduPlane SITL flies its own", file=sys.stderr)
+        return 2
     if args.arduplane:
         try:
             find_binary(args.arduplane)

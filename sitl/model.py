@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -135,6 +136,16 @@ def ideal_params() -> ModelParams:
     For tests of the laws themselves (the wind handling), apart from ArduPlane's limits."""
     return ModelParams(turn_efficiency=1.0, roll_omega=0.0, roll_delay=0.0, airspeed_omega=0.0,
                        energy_exchange=0.0, porpoise_climb=0.0)
+
+
+#: The stub's airframes by name (``vl-sitl sim|vehicles|demo --airframe``): the one fitted to
+#: ArduPlane SITL, the same with ArduPlane's sideslip in rolls, with its TECS porpoising, or ideal.
+AIRFRAMES: dict[str, Callable[[], ModelParams]] = {
+    "arduplane": ModelParams, "slip": slipping_params, "porpoise": porpoising_params, "ideal": ideal_params,
+}
+AIRFRAME_HELP = ("the stub fitted to ArduPlane SITL (default), the same with ArduPlane's sideslip in rolls "
+                 "(slip), the same with ArduPlane's TECS porpoising under the formation law's speed demands "
+                 "(porpoise: a formation as loose as ArduPlane's), or the ideal coordinated airframe")
 
 
 @dataclass(slots=True)

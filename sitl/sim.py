@@ -22,14 +22,12 @@ from protocol.epochs import fresh_epoch
 from protocol.readiness import ready_for_go
 from sitl.autopilot import Autopilot
 from sitl.links import LinkPlan
-from sitl.model import ModelParams, ideal_params, porpoising_params, slipping_params, wind_components
+from sitl.model import AIRFRAMES, wind_components
 from sitl.report import FlightRecord
 
 TICK = 0.1  # s, the daemon's 10 Hz loop
 
 
-# SimConfig.airframe -> the stub's airframe.
-AIRFRAMES = {"arduplane": ModelParams, "slip": slipping_params, "porpoise": porpoising_params, "ideal": ideal_params}
 
 
 @dataclass(frozen=True, slots=True)
