@@ -11,7 +11,8 @@ import logging
 import math
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -194,6 +195,14 @@ class Gains:
 LONE_BEHAVIOURS = ("route", "hold")
 
 
+class OnStop(StrEnum):
+    """The mode the daemon leaves its aircraft in when it stops in flight (a signal, an internal
+    error): commanded and confirmed before it exits (onboard/agent/supervisor.py)."""
+
+    LOITER = "loiter"  # circles where it is: an operator nearby takes over
+    RTL = "rtl"  # flies home: an aircraft beyond the operator's reach comes back by itself
+
+
 @dataclass(frozen=True, slots=True)
 class Safety:
     """Anti-collision (Section III-B) and what a team reduced to one aircraft does.
@@ -208,6 +217,8 @@ class Safety:
     ("route": the waiting circle in Phase 3, the waypoints in Phase 4, then circles the last
     one) or stops the mission ("hold": circles the waiting circle with the Phase 1 law in
     Phases 2-3, and the waypoint it was flying to in Phase 4), until an operator's command.
+
+    ``on_stop``: what the daemon hands its aircraft to when it stops in flight (:class:`OnStop`).
     """
 
     radius: float = 15.0  # active only inside this horizontal distance
@@ -219,6 +230,7 @@ class Safety:
     vertical_margin: float = 10.0  # m: pairs closer than this in altitude are judged horizontally
     horizon_s: float = 5.0  # s of look-ahead to the closest approach; 0: the present distance
     lone: str = "route"
+    on_stop: OnStop = OnStop.LOITER
 
 
 @dataclass(frozen=True, slots=True)
@@ -512,6 +524,9 @@ def _build(doc: dict[str, Any]) -> Mission:
         raise MissionError(f"safety.horizon_s = {safety.horizon_s}: must not be negative")
     if safety.lone not in LONE_BEHAVIOURS:
         raise MissionError(f"safety.lone = {safety.lone!r}: one of {', '.join(map(repr, LONE_BEHAVIOURS))}")
+    if safety.on_stop not in tuple(OnStop):
+        raise MissionError(f"safety.on_stop = {safety.on_stop!r}: one of {', '.join(repr(str(o)) for o in OnStop)}")
+    safety = replace(safety, on_stop=OnStop(safety.on_stop))
     if safety.min_separation >= safety.radius:
         raise MissionError(
             f"safety.min_separation = {safety.min_separation}: must be below safety.radius = "

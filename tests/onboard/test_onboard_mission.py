@@ -343,6 +343,19 @@ def test_the_limits_themselves_are_flyable():
     assert loads(variant(waiting__M=1)).waiting.M == 1
 
 
+def test_on_stop_is_loiter_unless_the_mission_says_rtl():
+    from onboard.mission import OnStop
+
+    assert load(PAPER).safety.on_stop is OnStop.LOITER
+    assert loads(variant(safety__on_stop="rtl")).safety.on_stop is OnStop.RTL
+    assert loads(variant(safety__on_stop="loiter")).safety.on_stop is OnStop.LOITER
+    # Anything else is one line naming the key, the value and the choices; case counts.
+    for bad in ("RTL", "land", ""):
+        message = refusal(variant(safety__on_stop=bad))
+        assert message == f"<mission>: safety.on_stop = {bad!r}: one of 'loiter', 'rtl'", message
+    assert refusal(variant(safety__on_stop=1)) == "<mission>: safety.on_stop = 1: expected a string"
+
+
 def test_removed_key_is_refused_saying_it_was_removed():
     message = refusal(variant(peers__rate_hz=10.0))
     assert "peers.rate_hz" in message and "no longer used" in message, message
