@@ -16,9 +16,10 @@ import numpy as np
 from onboard.agent.core import AgentCore, Tick
 from onboard.agent.interface import AttitudeTarget, OwnState
 from onboard.agent.membership import Rules
-from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, PeerTable
+from onboard.agent.phases import Flag, Kinematics, Order, PeerState, PeerTable
 from onboard.mission import Mission, Team
 from protocol.epochs import fresh_epoch
+from protocol.messages import CommandCode
 from protocol.readiness import ready_for_go
 from sitl.autopilot import Autopilot
 from sitl.links import LinkPlan
@@ -80,7 +81,7 @@ class _Agent:
     box: _Inbox
     killed_at: float | None = None
     last: Tick | None = None
-    pending_cmd: OperatorCommand | None = None
+    pending_cmd: Order | None = None
 
     def alive(self, now: float) -> bool:
         return now >= self.boot and self.killed_at is None
@@ -328,7 +329,7 @@ class Simulation:
         for a in live:
             if self.cfg.loss > 0 and self.rng.random() < self.cfg.loss:
                 continue  # this agent missed it: it must follow its peers
-            a.pending_cmd = OperatorCommand(CommandKind.GO, epoch)
+            a.pending_cmd = Order(CommandCode.GO, epoch)
 
 
     def _maybe_abort(self, now: float, phase: int) -> None:
@@ -346,7 +347,7 @@ class Simulation:
         self.go_epoch = None  # the operator may give `go` again once the team is ready
         self.record.event(now, 0, f"operator abort (epoch {epoch})")
         for a in live:
-            a.pending_cmd = OperatorCommand(CommandKind.ABORT, epoch)
+            a.pending_cmd = Order(CommandCode.ABORT, epoch)
 
 
 def simulate(mission: Mission, cfg: SimConfig) -> FlightRecord:

@@ -104,7 +104,7 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
-        if stop.is_set():  # the operator insists: out now, the aircraft already asked to LOITER
+        if stop.is_set():  # the operator insists: out now, the aircraft already asked for its stop mode
             log.error("second %s: exiting now", signal.Signals(signum).name)
             _exit_now(130)
         stop.set()
@@ -127,9 +127,9 @@ def main(args: argparse.Namespace) -> int:
     except (LinkError, ProtocolError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1
-    except Exception as e:  # the daemon has logged it and left the aircraft in LOITER
+    except Exception as e:  # the daemon has logged it and left the aircraft in its stop mode
         print(f"{prog}: stopped on an internal error ({type(e).__name__}: {e}); the aircraft was handed to "
-              "LOITER; the log has the details", file=sys.stderr)
+              f"{mission.safety.on_stop.name}; the log has the details", file=sys.stderr)
         if daemon.hung:
             _exit_now(3)
         return 3

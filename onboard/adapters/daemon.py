@@ -5,6 +5,11 @@ GLOBAL_POSITION_INT (asked for at 10 Hz of the autopilot's time) is one tick, so
 runs at the autopilot's pace under the SITL's speedup as in flight. What it does per tick is
 :meth:`onboard.agent.core.AgentCore.step`, the same call the lockstep simulator makes.
 
+This module is the IO: MAVLink and Zenoh in and out, the clocks, the files. What to do about
+what it hears is decided by :class:`onboard.agent.supervisor.Supervisor`, pure, which the
+lockstep simulator runs as well; the daemon hands it the times and facts and carries out its
+verdicts.
+
 Failsafes that are the daemon's (the phase manager handles lost peers and N):
 
 * telemetry silent for ``autopilot.telemetry_timeout`` s (wall clock: the autopilot's own
@@ -13,7 +18,8 @@ Failsafes that are the daemon's (the phase manager handles lost peers and N):
   the autopilot's GCS failsafe act if the loss lasts (else the last heading hold flies on);
 * position invalid (GPS lost, estimator without origin) while we fly GUIDED -> LOITER;
 * every peer lost -> the core flies on as a team of one; we report it;
-* SIGINT/SIGTERM -> LOITER if we were flying it, then a clean exit;
+* SIGINT/SIGTERM, or an internal error -> LOITER (RTL with ``safety.on_stop = "rtl"``) if we
+  were flying it, confirmed within 3 s, then the exit;
 * our own heartbeat to the autopilot, from MAV_GCS_SYSID: if this process dies, ArduPlane's
   GCS failsafe (FS_GCS_ENABL, FS_LONG_TIMEOUT, FS_LONG_ACTN = 1) brings the aircraft home.
   Those parameters are read at start-up, before anything that changes the aircraft, and a
@@ -41,32 +47,26 @@ from onboard.adapters.telemetry import TelemetryFusion
 from onboard.adapters.ticklog import TICK_COLUMNS, tick_row
 from onboard.agent import preflight
 from onboard.agent.core import AgentCore, Tick
-from onboard.agent.interface import Action, AttitudeTarget, OwnState, set_mode
-from onboard.agent.phases import CommandKind, EventKind, Flag, Kinematics, OperatorCommand, PeerState, Phase
+from onboard.agent.interface import Action, AttitudeTarget, OwnState
+from onboard.agent.phases import Kinematics, PeerState
+from onboard.agent.supervisor import Event, Supervisor, SupervisorConfig
 from onboard.mission import Mission
-from protocol.ardupilot import MavCmd, MavResult, PlaneMode
+from protocol.ardupilot import MavCmd, MavResult
 from protocol.errors import VlswarmError
 from protocol.keyspace import state_key
-from protocol.messages import CommandCode, EventCode, Health
+from protocol.messages import EventCode
 from protocol.shared.zenoh_session import ZenohSettings
 
 log = logging.getLogger("vlswarm.onboard")
 
 TICK_MIN = 0.09  # s of autopilot time: a faster position stream is not a faster loop
-# s (wall) without a tick after which no heartbeat goes to the autopilot: the controller is
-# not flying it, so its GCS failsafe (FS_LONG_TIMEOUT) must be free to take over.
-HEARTBEAT_TICK_S = 2.0
 CLOSE_S = 1.5  # s (wall) the Zenoh session is given to close
 # s (wall) from the stop (signal or failure) to the process's end whatever hangs: the 3 s of
-# LOITER's confirmation, the clean-up, and a margin.
+# the stop mode's confirmation (supervisor.STOP_CONFIRM_S), the clean-up, and a margin.
 EXIT_BOUND_S = 6.0
 TWIN_LISTEN_S = 1.5  # s (wall) listening for a daemon already flying our sysid before taking control
 TWIN_COUNT = 3  # its states seen within 5 s: one stray capture is not a twin
 
-
-# The phase manager's events as published. Being left alone changes the law flown (alone, an
-# agent holds or is its own VL), so it goes out as a phase change, as the phase changes do.
-_EVENT_CODES = {EventKind.PHASE: EventCode.PHASE_CHANGE, EventKind.ALONE: EventCode.PHASE_CHANGE}
 
 
 class DaemonError(VlswarmError):
@@ -153,7 +153,6 @@ class Stats:
     commands: int = 0
     nacks_by_command: dict[int, int] = field(default_factory=dict)  # arming is refused until pre-arm passes
     acks: int = 0
-    telemetry_losses: int = 0
     latency_ms: deque = field(default_factory=lambda: deque(maxlen=20000))
 
     @property
@@ -204,28 +203,14 @@ class Daemon:
         self.core: AgentCore | None = None
         self.peers: PeerLink | None = None
         self.sysid = cfg.sysid or 0
-        self.last_tick: Tick | None = None
-        self.last_own: OwnState | None = None
-        self._last_tick_t = -math.inf
-        self._last_tick_wall = -math.inf
-        self._last_hb_t = -math.inf
-        self._last_hb_wall = -math.inf
-        self._last_status_t = -math.inf
-        self._last_status_wall = -math.inf
-        self._last_loiter_wall = -math.inf
-        self._telemetry_lost = False
-        self._alone = False
-        self._rtl_requested = False
-        self._phases: list[list[float]] = []
+        self.sup = Supervisor(SupervisorConfig.of(cfg.mission, cfg.heartbeat_s, cfg.status_s), self.sysid)
+        self._last_tick_t = -math.inf  # steady: the position stream's pace
         self._tick_file: Any = None
         self._tick_writer: Any = None
         self._event_file: Any = None
         self._param_echo: dict[str, float] | None = None
         self._mode_requested: int | None = None
         self.hung = False  # a clean-up step did not finish in time: the process must not wait on it
-        self._passive = False  # another daemon flies our sysid: not a command, not a heartbeat more
-        self._twin_seen = False
-        self._twin_checked = -math.inf
         self._preflight: preflight.Verdict | None = None
 
     # ------------------------------------------------------------------ start-up
@@ -288,9 +273,7 @@ class Daemon:
             self._tick_writer = csv.writer(self._tick_file)
             self._tick_writer.writerow(TICK_COLUMNS)
             self._event_file = (cfg.log_dir / f"events-{sysid}.jsonl").open("w")
-        self._event(EventCode.INFO, f"vl-onboard up, sysid {sysid}")
-        for w in self._preflight.warnings:
-            self._event(EventCode.WARNING, w)
+        self._emit(self.sup.started(sysid, self._preflight.warnings))
 
     def _refuse_if_twin(self) -> None:
         """Listen TWIN_LISTEN_S for states on our own sysid that we did not send: a daemon
@@ -306,7 +289,7 @@ class Daemon:
 
         self._wait(heard, until + 5.0, "listening for a twin")
         if twin[0] is not None:
-            self._passive = True
+            self.sup.yield_to_twin()
             # Tell the twin, so that it reports the duplicate to the operator: a few of our own
             # states (their low seqs are refused as replays by everyone else).
             p = self.fusion.position
@@ -323,25 +306,14 @@ class Daemon:
                 f"{state_key(self.mission.team.name, self.sysid)}): not taking control")
 
     def _check_twin(self, wall: float) -> None:
-        """In flight, once a second: another daemon publishing our sysid. The later one (the
-        lower seq: both count up from their start) stops commanding and exits without touching
-        the aircraft; the earlier one flies on and tells the operator (Health.DUPLICATE)."""
-        if self.peers is None or wall - self._twin_checked < 1.0:
+        """In flight, once a second: another daemon publishing our sysid (the supervisor says
+        which of the two stops)."""
+        if self.peers is None or not self.sup.twin_due(wall):
             return
-        self._twin_checked = wall
-        other = self.peers.twin(count=TWIN_COUNT)
-        if other is None or self._twin_seen:
-            return
-        self._twin_seen = True
-        ours = self.peers.seq
-        if other > ours:
-            self._passive = True
-            self._event(EventCode.WARNING, f"duplicate sysid {self.sysid}: another vl-onboard started earlier "
-                                           f"(seq {other} > ours {ours}): this one stops commanding")
+        v = self.sup.twin(self.peers.twin(count=TWIN_COUNT), self.peers.seq)
+        self._emit(v.events)
+        if v.stop:
             self.stop.set()
-        else:
-            self._event(EventCode.WARNING, f"duplicate sysid {self.sysid}: another vl-onboard publishes it "
-                                           f"(seq {other} < ours {ours}): it must stop; flying on")
 
     def _set_takeoff_altitude(self, layer: float, deadline: float) -> None:
         """TKOFF_ALT = our layer: each aircraft climbs to its own altitude before it heads for WP0.
@@ -384,10 +356,7 @@ class Daemon:
                 self.fusion.feed(msg, time.monotonic())
                 if self.fusion.position is not None and self.fusion.unix_minus_boot is not None:
                     self.clock.observe(time.monotonic(), self.fusion.time())
-            # Not a word to an autopilot outside the team: a heartbeat would arm its GCS failsafe.
-            heard = self.fusion.mode is not None and self.fusion.sysid in self.mission.team.sysids
-            if heard and time.monotonic() - self._last_hb_wall >= 1.0:
-                self._last_hb_wall = time.monotonic()
+            if self.sup.starting(time.monotonic(), self.fusion.sysid if self.fusion.mode is not None else None):
                 self.link.heartbeat()
 
     # ------------------------------------------------------------------ the loop
@@ -408,20 +377,21 @@ class Daemon:
                 self._housekeeping(wall)
             self._shutdown()
         except Exception:
-            # Whatever broke, the aircraft is not left on our last setpoints: LOITER first
-            # (the forced roll would lapse in 3 s anyway), then the error to the operator.
-            log.exception("sysid %s: the daemon failed; handing the aircraft to LOITER", self.sysid)
+            # Whatever broke, the aircraft is not left on our last setpoints: the stop mode
+            # first (the forced roll would lapse in 3 s anyway), then the error to the operator.
+            mode = self.sup.cfg.stop_mode.name
+            log.exception("sysid %s: the daemon failed; handing the aircraft to %s", self.sysid, mode)
             try:
                 self._shutdown()
             except Exception as e:  # the link itself may be what failed
-                log.error("sysid %s: LOITER could not be sent: %s", self.sysid, e)
+                log.error("sysid %s: %s could not be sent: %s", self.sysid, mode, e)
             raise
         finally:
             try:
                 self._close()
             except Exception as e:  # a full disk in the summary must not hide the first error
                 log.error("sysid %s: closing: %s", self.sysid, e)
-        if self._passive:
+        if self.sup.passive:
             raise DaemonError(f"sysid {self.sysid}: another vl-onboard, started earlier, flies this aircraft: "
                               "stopped commanding it")
         return 0
@@ -445,13 +415,11 @@ class Daemon:
         new_position = self.fusion.feed(msg, wall)
         if new_position:
             jump, step = self.fusion.take_clock_jump(), self.fusion.take_clock_rebase()
-            if jump is not None:
-                self._event(EventCode.WARNING, f"autopilot clock jumped {jump:+.0f} s")
             if step is not None:
                 # The peers' clock follows the autopilot's re-based one; the loop is paced by
                 # steady_time, which the step does not move.
                 self.clock.reset()
-                self._event(EventCode.WARNING, f"clock re-based {step:+.0f} s")
+            self._emit(self.sup.clock(jump, step))
             self.clock.observe(wall, self.fusion.time())
             return self.fusion.steady_time() - self._last_tick_t >= TICK_MIN
         return False
@@ -461,76 +429,54 @@ class Daemon:
         own = self.fusion.own_state()
         now = own.t  # the autopilot's UNIX time: the peers' ages, our states' stamps, the logs
         steady = self.fusion.steady_time()  # never jumps: the core's timers and our schedules
-        if self._telemetry_lost:
-            self._telemetry_lost = False
-            self._event(EventCode.INFO, "telemetry back")
+        begin = self.sup.begin_tick(self.peers.take_commands())
+        self._emit(begin.events)
         peers = self._peer_states(now)
-        tick = self.core.step(steady, own, peers, self._take_command())
-        actions = list(tick.actions)
-        if self._rtl_requested:
-            self._rtl_requested = False
-            actions.append(set_mode(PlaneMode.RTL))
-        if (not own.position_valid and own.mode == PlaneMode.GUIDED and tick.decision.phase >= Phase.WAIT
-                and wall - self._last_loiter_wall >= 2.0):
-            # GUIDED overrides fly on blind without a position; LOITER holds on the autopilot's own.
-            self._last_loiter_wall = wall
-            actions.append(set_mode(PlaneMode.LOITER))
-            self._event(EventCode.WARNING, "position invalid: LOITER")
-        for a in actions:
+        tick = self.core.step(steady, own, peers, begin.order)
+        info = self.peers.epoch_info()
+        v = self.sup.end_tick(wall, steady, own, tick, info.epoch, info.command)
+        for a in v.actions:
             self._send(a)
-        self._last_tick_t, self._last_tick_wall = steady, wall
-        self.last_tick, self.last_own = tick, own
+        self._last_tick_t = steady
         self.stats.ticks += 1
         d = tick.decision
         p = self.fusion.position
         assert p is not None
-        if own.position_valid:
+        if v.publish_state:
             # The velocity the laws flew (autopilot.velocity_filter_s), so that peers see the same.
             ve, vn, vd = (tick.vel[0], tick.vel[1], -tick.vel[2]) if tick.vel is not None else (p.ve, p.vn, p.vd)
             self.peers.publish_state(lat=p.lat, lon=p.lon, alt=p.alt, vn=vn, ve=ve, vd=vd, phase=int(d.phase),
-                                     epoch=d.epoch, command=self._command_code(d), flags=int(d.flags), time_s=now,
+                                     epoch=d.epoch, command=int(v.command), flags=int(d.flags), time_s=now,
                                      team=d.team_mask or 0, heard=d.heard_mask or 0)
-        if not self._phases or self._phases[-1][0] != d.phase:
-            self._phases.append([int(d.phase), round(now, 2)])
-        for e in d.events:
-            self._event(_EVENT_CODES.get(e.kind, EventCode.INFO), e)
-        alone = bool(d.flags & Flag.ALONE) and d.phase >= Phase.WAIT
-        if alone != self._alone:
-            self._alone = alone
-            self._event(EventCode.WARNING if alone else EventCode.INFO,
-                        "alone: flying as a team of one" if alone else "peers back")
+        self._emit(v.events)
         if self._tick_writer is not None:
             try:
                 self._tick_writer.writerow(tick_row(now, self.sysid, own, tick))
             except OSError as e:  # a full disk degrades the log, never the flight
                 log.error("sysid %s: tick log stopped: %s", self.sysid, e)
                 self._tick_writer = None
-        if steady - self._last_hb_t >= self.cfg.heartbeat_s:
-            self._last_hb_t, self._last_hb_wall = steady, wall
+        if v.heartbeat:
             self.link.heartbeat()
-        if steady - self._last_status_t >= self.cfg.status_s:
-            self._last_status_t, self._last_status_wall = steady, wall
+        if v.status:
             self._publish_status(wall)
         return True
+
+    @property
+    def last_tick(self) -> Tick | None:
+        return self.sup.last
+
+    @property
+    def last_own(self) -> OwnState | None:
+        return self.sup.last_own
 
     def _housekeeping(self, wall: float) -> None:
         """What must happen even when telemetry stops: the telemetry failsafe, status to the operator."""
         self._check_twin(wall)
-        last = self.fusion.last_rx_wall
-        if last is not None and wall - last > self.mission.autopilot.telemetry_timeout and not self._telemetry_lost:
-            self._telemetry_lost = True
-            self.stats.telemetry_losses += 1
-            self._event(EventCode.WARNING, "telemetry lost: not commanding")
-        ticking = wall - self._last_tick_wall <= HEARTBEAT_TICK_S
-        if not self._telemetry_lost and ticking and wall - self._last_hb_wall >= 5.0:
-            # Normally heartbeats follow the autopilot's clock (in _tick); this is the fallback.
-            # Deaf, or not ticking (positions stopped while other messages flow), we stay
-            # silent: heartbeats would hold off the GCS failsafe of an aircraft we no longer
-            # control, leaving it on its last GUIDED overrides.
-            self._last_hb_wall = wall
+        v = self.sup.idle(wall, self.fusion.last_rx_wall)
+        self._emit(v.events)
+        if v.heartbeat:
             self.link.heartbeat()
-        if self._telemetry_lost and wall - self._last_status_wall >= 1.0:
-            self._last_status_wall = wall
+        if v.status:
             self._publish_status(wall)
 
     # ------------------------------------------------------------------ peers and commands
@@ -545,27 +491,6 @@ class Daemon:
                                  s.epoch, s.flags, max(e.age, 0.0), s.team, s.heard))
         return out
 
-    def _take_command(self) -> OperatorCommand | None:
-        assert self.peers is not None
-        cmds = self.peers.take_commands()
-        if not cmds:
-            return None
-        c = cmds[-1]  # each advanced the epoch: the last one is the operator's current will
-        self._event(EventCode.INFO, f"operator {CommandCode(c.code).name.lower()} epoch {c.epoch}")
-        if c.code == CommandCode.GO:
-            return OperatorCommand(CommandKind.GO, c.epoch)
-        if c.code == CommandCode.ABORT_RTL:
-            self._rtl_requested = True
-        return OperatorCommand(CommandKind.ABORT, c.epoch)
-
-    def _command_code(self, d: Any) -> int:
-        assert self.peers is not None
-        info = self.peers.epoch_info()
-        if info.epoch == d.epoch:
-            return int(info.command)
-        return int(CommandCode.GO if d.phase >= Phase.TRANSITION else CommandCode.NONE if d.epoch == 0
-                   else CommandCode.ABORT)
-
     def _send(self, cmd: Action) -> None:
         if isinstance(cmd, AttitudeTarget):
             self.link.send_roll(self.sysid, cmd.roll)  # not a COMMAND: no ACK, refreshed every tick
@@ -579,30 +504,16 @@ class Daemon:
         if self.peers is None:
             return
         f = self.fusion
-        tick, own = self.last_tick, self.last_own
-        health = 0
-        if f.armed:
-            health |= Health.ARMED
-        if not self._telemetry_lost and f.last_rx_wall is not None:
-            health |= Health.TELEMETRY
-        if f.position_valid():
-            health |= Health.POSITION
-        if tick is not None and tick.commanding and not self._telemetry_lost:
-            health |= Health.COMMANDING
-        if self._alone:
-            health |= Health.ALONE
-        if self._twin_seen:
-            health |= Health.DUPLICATE
-        slot = None
-        if tick is not None and own is not None and tick.decision.phase >= Phase.WAIT:
-            d = tick.decision
-            r = float(np.hypot(own.pos[0] - d.vl.pos[0], own.pos[1] - d.vl.pos[1]))
-            slot = abs(r - d.setting.r0)
+        health = self.sup.health(bool(f.armed), f.last_rx_wall is not None, f.position_valid())
         self.peers.publish_status(
-            mode=f.mode, health=health, airspeed=f.airspeed or 0.0, slot_distance=slot,
+            mode=f.mode, health=int(health), airspeed=f.airspeed or 0.0, slot_distance=self.sup.slot_distance(),
             peers=len(self.peers.view()), telemetry_age=None if f.last_rx_wall is None else wall - f.last_rx_wall,
             nacks=self.stats.nacks, telemetry_rejected=sum(f.rejected.values()),
         )
+
+    def _emit(self, events: tuple[Event, ...]) -> None:
+        for e in events:
+            self._event(e.code, e.text)
 
     def _event(self, code: int, text: str) -> None:
         t = self.fusion.time() if self.fusion.ready else time.time()
@@ -620,21 +531,21 @@ class Daemon:
 
     # ------------------------------------------------------------------ shut-down
     def _shutdown(self) -> None:
-        """SIGINT/SIGTERM: leave the aircraft in LOITER, not on a heading hold that flies on forever."""
-        tick = self.last_tick
-        if tick is None or self.fusion.mode != PlaneMode.GUIDED or self._passive:
-            return  # passive: the aircraft is another daemon's, LOITER would take it from it
-        self._event(EventCode.WARNING, "daemon stopping: LOITER")
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline and self.fusion.mode != PlaneMode.LOITER:
-            self._send(set_mode(PlaneMode.LOITER))
-            until = time.monotonic() + 0.5
-            while time.monotonic() < until and self.fusion.mode != PlaneMode.LOITER:
-                msg = self.link.recv(0.05)
-                if msg is not None:
-                    self._handle(msg, time.monotonic())
-        if self.fusion.mode != PlaneMode.LOITER:
-            log.error("sysid %s: the autopilot did not confirm LOITER", self.sysid)
+        """SIGINT/SIGTERM or a failure: the supervisor's stop mode (LOITER, or RTL by
+        ``safety.on_stop``), asked for until the autopilot confirms it or 3 s have passed."""
+        s = self.sup.begin_stop(time.monotonic(), self.fusion.mode)
+        while True:
+            self._emit(s.events)
+            for a in s.actions:
+                self._send(a)
+            if s.done:
+                break
+            msg = self.link.recv(0.05)
+            if msg is not None:
+                self._handle(msg, time.monotonic())
+            s = self.sup.stopping(time.monotonic(), self.fusion.mode)
+        if s.confirmed is False and s.mode is not None:
+            log.error("sysid %s: the autopilot did not confirm %s", self.sysid, s.mode.name)
 
     def summary(self) -> dict[str, Any]:
         """What the daemon did, for the flight report (written as daemon-<sysid>.json)."""
@@ -644,9 +555,9 @@ class Daemon:
             "commands_sent": self.stats.commands,
             "command_acks": self.stats.acks,
             "command_nacks": {str(k): v for k, v in sorted(self.stats.nacks_by_command.items())},
-            "telemetry_losses": self.stats.telemetry_losses,
+            "telemetry_losses": self.sup.telemetry_losses,
             "latency_ms": self.stats.latency(),
-            "phases": self._phases,
+            "phases": self.sup.phases,
             "peers": self.peers.counters() if self.peers is not None else {},
             "rejected": self.peers.rejected() if self.peers is not None else {},
             "telemetry_rejected": dict(self.fusion.rejected), "commands_refused": dict(self.link.refused),

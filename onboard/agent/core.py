@@ -17,7 +17,7 @@ from onboard.agent.phases import (
     Decision,
     Flag,
     Kinematics,
-    OperatorCommand,
+    Order,
     PeerState,
     Phase,
     PhaseManager,
@@ -70,7 +70,7 @@ class AgentCore:
 
     def step(
         self, now: float, own: OwnState, peers: list[PeerState],
-        command: OperatorCommand | None = None,
+        command: Order | None = None,
     ) -> Tick:
         m = self.mission
         actions: list[Action] = []

@@ -32,6 +32,7 @@ from onboard.law import guidance
 from onboard.mission import Mission
 from protocol.epochs import command_of_phase, supersedes
 from protocol.flags import WP_SHIFT, Flag
+from protocol.messages import CommandCode
 
 
 class Phase(IntEnum):
@@ -85,14 +86,16 @@ class AgentEvent(str):
         return event
 
 
-class CommandKind(IntEnum):
-    GO = 1
-    ABORT = 2
-
-
 @dataclass(frozen=True, slots=True)
-class OperatorCommand:
-    kind: CommandKind
+class Order:
+    """An operator's command as the phase manager takes it: GO or ABORT with its epoch.
+
+    Not the wire's :class:`protocol.messages.OperatorCommand` (sender, seq, stamp, target): the
+    supervisor (onboard/agent/supervisor.py) turns each of those into an Order, ABORT_RTL into
+    ABORT and an RTL of its own, since the phase manager's part of both aborts is the same.
+    """
+
+    code: CommandCode
     epoch: int
 
 
@@ -334,7 +337,7 @@ class PhaseManager:
         now: float,
         own: Kinematics,
         peers: list[PeerState],
-        command: OperatorCommand | None = None,
+        command: Order | None = None,
         takeoff_done: bool = False,
     ) -> Decision:
         m = self.mission
@@ -345,13 +348,13 @@ class PhaseManager:
 
         # 1. Operator command with a fresh epoch.
         if command is not None and supersedes(command.epoch, self.epoch):
-            self._new_epoch(command.epoch, command.kind, events, "operator")
+            self._new_epoch(command.epoch, command.code, events, "operator")
         # 2. A newer epoch seen in a peer's state: follow it as if commanded (the first such).
         if live.size:
             j = int(np.argmax(epoch))
             if supersedes(int(epoch[j]), self.epoch):
-                kind = CommandKind(command_of_phase(int(phase[j])))
-                self._new_epoch(int(epoch[j]), kind, events, f"peer {int(c.sysid[live[j]])}")
+                code = command_of_phase(int(phase[j]))
+                self._new_epoch(int(epoch[j]), code, events, f"peer {int(c.sysid[live[j]])}")
         # 3. Phase 0 ends by the autopilot's own procedure (the daemon says when).
         if self.phase == Phase.TAKEOFF and takeoff_done:
             self._enter(Phase.WAIT, events, "at WP0")
@@ -620,17 +623,17 @@ class PhaseManager:
         beacon = v.setting.vl == VirtualLeaderKind.BEACON
         self._membership.observe(now, v.setting.members, v.X, v.V, v.vl.pos, v.vl.vel, beacon, heard)
 
-    def _new_epoch(self, epoch: int, kind: CommandKind, events: list[AgentEvent], by: str) -> None:
+    def _new_epoch(self, epoch: int, code: CommandCode, events: list[AgentEvent], by: str) -> None:
         self.epoch = epoch
         if self.phase == Phase.TAKEOFF:
-            text = f"epoch {epoch} ({kind.name.lower()} from {by}) noted in take-off"
+            text = f"epoch {epoch} ({code.name.lower()} from {by}) noted in take-off"
             events.append(AgentEvent(EventKind.EPOCH, text))
             return
-        target = Phase.TRANSITION if kind == CommandKind.GO else Phase.WAIT
+        target = Phase.TRANSITION if code == CommandCode.GO else Phase.WAIT
         self.phase = Phase.WAIT  # an epoch restarts the phase sequence; go then lifts it to 2
         self.wp_index = 0
         self._timers = _Timers()
-        self._enter(target, events, f"{kind.name.lower()} (epoch {epoch}) from {by}")
+        self._enter(target, events, f"{code.name.lower()} (epoch {epoch}) from {by}")
 
     def _enter(self, phase: int, events: list[AgentEvent], why: str) -> None:
         if phase == self.phase:

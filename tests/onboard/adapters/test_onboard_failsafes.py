@@ -49,7 +49,8 @@ NO_FAILSAFE = {"FS_GCS_ENABL": 0, "FS_LONG_ACTN": 0, "FS_LONG_TIMEOUT": 5.0}
 class Flight:
     """One stub vehicle (sysid 1) and one daemon flying it."""
 
-    def __init__(self, tmp: Path, params: dict[str, float] = FAILSAFE_PARAMS, *extra: str) -> None:
+    def __init__(self, tmp: Path, params: dict[str, float] = FAILSAFE_PARAMS, *extra: str,
+                 mission: Path = MISSION) -> None:
         self.tmp = tmp
         self.faults = FaultPlan()
         base = free_ports(1)[0]
@@ -65,7 +66,7 @@ class Flight:
         self.logs = tmp / "logs"
         self.out = tmp / "daemon.out"
         self.proc = subprocess.Popen(
-            vl_onboard(MISSION, base, 1, key, conf, self.logs, *extra),
+            vl_onboard(mission, base, 1, key, conf, self.logs, *extra),
             stdout=self.out.open("w"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
 
@@ -150,6 +151,32 @@ def test_sigterm_leaves_the_aircraft_in_loiter(flight: Flight) -> None:
     assert ap.failsafe and timeout <= modes[1][0] - last_hb <= timeout + 1.0
     summary = json.loads((flight.logs / "daemon-1.json").read_text())
     assert summary["ticks"] > 100 and summary["phases"][-1][0] == 1
+
+
+def test_sigterm_with_on_stop_rtl_leaves_the_aircraft_in_rtl(tmp_path: Path) -> None:
+    """safety.on_stop = "rtl": the daemon's stop asks for RTL, confirmed before it exits, and
+    nothing changes the mode after (the GCS failsafe, when it fires, finds RTL already)."""
+    text = MISSION.read_text().replace('on_stop = "loiter"', 'on_stop = "rtl"')
+    assert 'on_stop = "rtl"' in text
+    mission = tmp_path / "rtl.toml"
+    mission.write_text(text)
+    f = Flight(tmp_path, mission=mission)
+    try:
+        f.in_phase_1()
+        t_term = f.now
+        f.proc.send_signal(signal.SIGTERM)
+        assert f.proc.wait(timeout=5) == 0, f.out.read_text()[-2000:]
+        ap = f.v.ap
+        modes = f.call(lambda: [(t, m) for t, m in ap.modes if t >= t_term])
+        assert [m for _, m in modes] == [PlaneMode.RTL], modes  # the daemon's RTL, confirmed before it exits
+        assert modes[0][0] - t_term <= 3.0 * SPEEDUP  # within the 3 s (wall) of its confirmation
+        assert "daemon stopping: RTL" in f.events() and "daemon stopping: LOITER" not in f.events()
+        t_exit = f.now
+        f.wait(lambda: f.now >= t_exit + FAILSAFE_PARAMS["FS_LONG_TIMEOUT"] + 2.0,
+               FAILSAFE_PARAMS["FS_LONG_TIMEOUT"] + 3.0, "the GCS failsafe's time and more", daemon=False)
+        assert f.call(lambda: [m for t, m in ap.modes if t >= t_term]) == [PlaneMode.RTL]
+    finally:
+        f.close()
 
 
 def home_distance(f: Flight) -> float:

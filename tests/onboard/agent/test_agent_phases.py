@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from support import PAPER
 
-from onboard.agent.phases import CommandKind, Flag, Kinematics, OperatorCommand, PeerState, Phase, PhaseManager
+from onboard.agent.phases import Flag, Kinematics, Order, PeerState, Phase, PhaseManager
 from onboard.mission import load
+from protocol.messages import CommandCode
 
 
 @pytest.fixture(scope="module")
@@ -54,11 +55,11 @@ def test_splay_held_for_dwell_makes_ready(mission):
 
 def test_go_then_abort_with_epochs(mission):
     pm = in_phase1(mission)
-    d = pm.step(1.0, on_circle(mission, 0.0), [], OperatorCommand(CommandKind.GO, 1))
+    d = pm.step(1.0, on_circle(mission, 0.0), [], Order(CommandCode.GO, 1))
     assert (d.phase, d.epoch, d.setting.M) == (Phase.TRANSITION, 1, 1)
-    stale = pm.step(1.1, on_circle(mission, 0.0), [], OperatorCommand(CommandKind.ABORT, 1))
+    stale = pm.step(1.1, on_circle(mission, 0.0), [], Order(CommandCode.ABORT, 1))
     assert stale.phase == Phase.TRANSITION  # same epoch: ignored, replays cannot move it
-    d = pm.step(1.2, on_circle(mission, 0.0), [], OperatorCommand(CommandKind.ABORT, 2))
+    d = pm.step(1.2, on_circle(mission, 0.0), [], Order(CommandCode.ABORT, 2))
     assert (d.phase, d.epoch, d.setting.M) == (Phase.WAIT, 2, 1)  # alone: the splay of one
 
 
@@ -81,7 +82,7 @@ def test_membership_follows_live_peers(mission):
     d = pm.step(1.1, on_circle(mission, 0.0), [])
     assert d.setting.members == (1,) and d.flags & Flag.ALONE
     # In formation the radius is d0 / (2 sin(pi/N)) of the live team.
-    pm.step(1.2, on_circle(mission, 0.0), [], OperatorCommand(CommandKind.GO, 1))
+    pm.step(1.2, on_circle(mission, 0.0), [], Order(CommandCode.GO, 1))
     pm.phase = Phase.FORMATION
     d = pm.step(1.3, on_circle(mission, 0.0), [peer(mission, 2, 0.1, phase=3, epoch=1),
                                                peer(mission, 3, 0.2, phase=3, epoch=1)])
