@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 
 @dataclass
@@ -224,3 +225,39 @@ def parse_gps_loss(text: str) -> GpsLoss:
     if not dur > 0.0:
         raise ValueError(f"expected SYSID@T[:DURATION] with DURATION > 0, got {text!r}")
     return GpsLoss(sysid, at, dur)
+
+
+class DaemonFaultKind(StrEnum):
+    """A fault of the companion's side, for the lockstep simulator (sitl/sim.py), where the
+    daemon's supervisor (onboard/agent/supervisor.py) meets it as the daemon would."""
+
+    TELEMETRY_LOSS = "telemetry_loss"  # the autopilot link cut both ways for ``duration``
+    GPS_LOSS = "gps_loss"  # no fix for ``duration``: the position invalid, the estimator on
+    CRASH = "crash"  # an unhandled exception: the stop mode (safety.on_stop) asked, then silence
+    KILL = "kill"  # SIGKILL: silence at once, no heartbeat more
+    CLOCK_JUMP = "clock_jump"  # SYSTEM_TIME ``step`` s off for ``duration``
+    ABORT_RTL = "abort_rtl"  # the operator's `vl-gcs abort --rtl` (sysid 0: the whole team)
+
+
+@dataclass(frozen=True, slots=True)
+class DaemonFault:
+    """One daemon-side fault of a lockstep flight (:attr:`sitl.sim.SimConfig.faults`).
+
+    It starts ``at`` s of simulated time, or with ``phase`` set, ``at`` s after the agent
+    (sysid 0: every flying agent) first entered that phase, which a test can name without
+    knowing when the flight gets there."""
+
+    kind: DaemonFaultKind
+    sysid: int = 0
+    at: float = 0.0
+    phase: int | None = None
+    duration: float = math.inf  # TELEMETRY_LOSS, GPS_LOSS, CLOCK_JUMP
+    step: float = 0.0  # CLOCK_JUMP, s
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.at) and self.at >= 0.0) or not self.duration > 0.0:
+            raise ValueError(f"{self.kind}: expected at >= 0 and a duration > 0, got {self.at}, {self.duration}")
+        if self.sysid == 0 and self.kind != DaemonFaultKind.ABORT_RTL:
+            raise ValueError(f"{self.kind}: names one agent (sysid 0, the whole team, is for abort_rtl only)")
+        if self.kind == DaemonFaultKind.CLOCK_JUMP and not (math.isfinite(self.step) and self.step != 0.0):
+            raise ValueError(f"clock_jump: expected a finite nonzero step, got {self.step}")
