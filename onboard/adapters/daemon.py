@@ -463,6 +463,7 @@ class Daemon:
 
     @property
     def last_tick(self) -> Tick | None:
+        """The core's last tick (the supervisor keeps it: its health bits and its stop read it)."""
         return self.sup.last
 
     @property
