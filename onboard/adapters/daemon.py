@@ -53,6 +53,7 @@ from onboard.agent.supervisor import Event, Supervisor, SupervisorConfig
 from onboard.mission import Mission
 from protocol.ardupilot import MavCmd, MavResult
 from protocol.errors import VlswarmError
+from protocol.flags import Flag
 from protocol.keyspace import state_key
 from protocol.messages import EventCode
 from protocol.shared.zenoh_session import ZenohSettings
@@ -295,7 +296,7 @@ class Daemon:
             p = self.fusion.position
             for _ in range(TWIN_COUNT + 2):
                 peers.publish_state(lat=p.lat if p else 0.0, lon=p.lon if p else 0.0, alt=p.alt if p else 0.0,
-                                    vn=0.0, ve=0.0, vd=0.0, phase=0, epoch=0,
+                                    vn=0.0, ve=0.0, vd=0.0, phase=0, epoch=0, flags=int(Flag.HOLD),
                                     time_s=self.fusion.time() if self.fusion.unix_minus_boot is not None else None)
                 # Spaced, and the session kept open a moment: Zenoh batches puts, and closing
                 # at once could drop them.
@@ -310,7 +311,7 @@ class Daemon:
         which of the two stops)."""
         if self.peers is None or not self.sup.twin_due(wall):
             return
-        v = self.sup.twin(self.peers.twin(count=TWIN_COUNT), self.peers.seq)
+        v = self.sup.twin(self.peers.twin(count=TWIN_COUNT), self.peers.seq, commanding=not self.peers.twin_holds())
         self._emit(v.events)
         if v.stop:
             self.stop.set()
@@ -394,6 +395,9 @@ class Daemon:
         if self.sup.passive:
             raise DaemonError(f"sysid {self.sysid}: another vl-onboard, started earlier, flies this aircraft: "
                               "stopped commanding it")
+        if self.sup.twin_tie:
+            raise DaemonError(f"sysid {self.sysid}: another vl-onboard started at the same time on this aircraft: "
+                              "both stopped; start one")
         return 0
 
     def _handle(self, msg: Any, wall: float) -> bool:

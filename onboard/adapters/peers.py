@@ -50,6 +50,7 @@ from typing import Any, Final
 from protocol import keyspace
 from protocol.epochs import supersedes
 from protocol.errors import REASONS, TELEMETRY, CodecError, LinkError
+from protocol.flags import Flag
 from protocol.freshness import ClockConfig, FreshnessConfig, Receiver
 from protocol.messages import (
     MAX_PHASE,
@@ -221,7 +222,7 @@ class PeerLink:
         # never sent: another vl-onboard with our sysid (monotonic time seen, its seq).
         self._sent: dict[int, int] = {}  # seq -> time_ms of our recent states
         self._sent_order: deque[int] = deque()
-        self._twins: deque[tuple[float, int]] = deque(maxlen=_MAX_QUEUED)
+        self._twins: deque[tuple[float, int, bool]] = deque(maxlen=_MAX_QUEUED)  # (wall, seq, holds)
         self._logs = LogLimiter(_LOG_EVERY_S)
         self._given_session = session
         self._session: Any | None = None
@@ -566,7 +567,7 @@ class PeerLink:
             fresh = abs(msg.time_ms - now * 1000) <= self.config.stale_s * 1000 + _TWIN_SLACK_MS
             if isinstance(msg, AgentState) and msg.sysid == self.config.sysid and fresh \
                     and self._sent.get(msg.seq) != msg.time_ms:
-                self._twins.append((time.monotonic(), msg.seq))
+                self._twins.append((time.monotonic(), msg.seq, bool(msg.flags & Flag.HOLD)))
 
     def twin(self, window_s: float = 5.0, count: int = 3) -> int | None:
         """Another daemon publishing our sysid: the highest seq it sent within ``window_s``
@@ -575,8 +576,17 @@ class PeerLink:
         Seqs count up from the start, so the daemon with the lower seq is the later one."""
         t = time.monotonic()
         with self._lock:
-            seen = [q for w, q in self._twins if t - w <= window_s]
+            seen = [q for w, q, _ in self._twins if t - w <= window_s]
         return max(seen) if len(seen) >= count else None
+
+    def twin_holds(self, window_s: float = 5.0) -> bool:
+        """Whether every state of the twin within ``window_s`` says it holds (Flag.HOLD): it
+        does not command, as a daemon that refused at its start-up says in the states it sends
+        to be reported."""
+        t = time.monotonic()
+        with self._lock:
+            holds = [h for w, _, h in self._twins if t - w <= window_s]
+        return bool(holds) and all(holds)
 
     @property
     def seq(self) -> int:

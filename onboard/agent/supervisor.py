@@ -44,6 +44,10 @@ START_HEARTBEAT_S = 1.0  # s (wall) between heartbeats while starting (the clock
 LOITER_RETRY_S = 2.0  # s (wall) between LOITERs asked for an invalid position (one may be lost)
 STATUS_LOST_S = 1.0  # s (wall) between statuses while the telemetry is lost (no tick paces them)
 TWIN_CHECK_S = 1.0  # s (wall) between looks for another daemon on our sysid
+# Seqs (every message a daemon sends, about 11 a second) within which two twins cannot tell
+# which started first: the other's seq is a state or two old when read, and started together
+# they count alike.
+TWIN_TIE_SEQ = 30
 STOP_CONFIRM_S = 3.0  # s (wall) the stop mode is asked for until the autopilot confirms it
 STOP_RESEND_S = 0.5  # s (wall) between two asks: a DO_SET_MODE may be lost, an ACK too
 
@@ -71,6 +75,7 @@ class DaemonEvent(StrEnum):
     PEERS_BACK = "peers_back"
     TWIN_YIELD = "twin_yield"  # another daemon, started earlier, flies our sysid: this one stops
     TWIN_REPORT = "twin_report"  # another daemon, started later, publishes our sysid: it must stop
+    TWIN_TIE = "twin_tie"  # another daemon, started at the same time: neither can tell, both stop
     STOPPING = "stopping"  # the stop mode asked for (signal or failure)
 
 
@@ -176,6 +181,7 @@ class Supervisor:
         self.alone = False
         self.passive = False  # another daemon flies our sysid: not a command, not a heartbeat more
         self.twin_seen = False
+        self.twin_tie = False  # a twin started with us: this daemon stops (the stop mode), as does the other
         self.last: Tick | None = None  # the core's last tick, and the state it was given
         self.last_own: OwnState | None = None
         self.phases: list[list[float]] = []  # [phase, autopilot time] at each change
@@ -348,15 +354,26 @@ class Supervisor:
         self._twin_checked = wall
         return True
 
-    def twin(self, other_seq: int | None, our_seq: int) -> Verdict:
+    def twin(self, other_seq: int | None, our_seq: int, commanding: bool = True) -> Verdict:
         """Another daemon publishes our sysid, its highest seq ``other_seq`` (None: none heard).
 
         Both count seqs up from their start, so the one with the lower seq started later: it
         stops commanding and exits without touching the aircraft, and the earlier flies on and
-        tells the operator (Health.DUPLICATE). Decided once."""
+        tells the operator (Health.DUPLICATE). Started together (seqs within TWIN_TIE_SEQ) both
+        stop, unless the other says it is not ``commanding`` (a daemon that refused at its
+        start-up and only tells us). Decided once."""
         if other_seq is None or self.twin_seen:
             return _NOTHING
         self.twin_seen = True
+        if commanding and abs(other_seq - our_seq) <= TWIN_TIE_SEQ:
+            # Started together (both passed the start-up listen before either published): if
+            # each took the other for the later, both would fly on. Both stop instead, leaving
+            # the aircraft in the stop mode, or to its failsafe when no longer heartbeated.
+            self.twin_tie = True
+            return Verdict(events=(Event(DaemonEvent.TWIN_TIE, EventCode.WARNING,
+                                         f"duplicate sysid {self.sysid}: another vl-onboard started with this one "
+                                         f"(seq {other_seq}, ours {our_seq}): both stop"),),
+                           stop=True)
         if other_seq > our_seq:
             self.passive = True
             return Verdict(events=(Event(DaemonEvent.TWIN_YIELD, EventCode.WARNING,

@@ -33,6 +33,7 @@ from protocol.shared.zenoh_session import loopback_config_text
 from sitl.faults import FaultPlan
 from sitl.mavlink_server import Swarm, SwarmThread, start_in_thread
 from sitl.ports import free_ports
+from sitl.relay import TcpRelay
 
 pytestmark = pytest.mark.integration
 
@@ -473,3 +474,51 @@ def test_a_second_daemon_on_a_sysid_already_flown_refuses_and_the_first_reports_
     # Nothing the second sent changed the aircraft: no PARAM_SET, no mode, arming or reposition.
     assert f.call(taking_control) == before
     f.wait(lambda: any("duplicate sysid 1" in e for e in f.events()), 20, "the first daemon reports the twin")
+
+
+def test_two_daemons_started_together_on_one_sysid_both_stop(tmp_path: Path) -> None:
+    """Two vl-onboard started together on one aircraft, whose Zenoh link comes up only once both
+    have taken control (so that neither hears the other at its start-up listen, as when they
+    start within a few tenths of a second). Each then hears the other on its own sysid, neither
+    can tell which came first, and both stop in one line: no two controllers fly on side by
+    side, and the aircraft, no longer heartbeated, is left to its GCS failsafe (RTL)."""
+    base = free_ports(1)[0]
+    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, params=FAILSAFE_PARAMS))
+    v = h.swarm.vehicle(1)
+    key = tmp_path / "swarm.key"
+    write_key_file(key)
+    ports = free_ports(2)
+    relays = [TcpRelay(p) for p in ports]  # relays[i] leads to daemon i's listener
+    for r in relays:
+        r.cut()
+    procs: list[subprocess.Popen[str]] = []
+    outs = [tmp_path / f"d{i}.out" for i in (0, 1)]
+    try:
+        for i in (0, 1):
+            conf = tmp_path / f"zenoh{i}.json5"
+            conf.write_text(loopback_config_text([f"tcp/127.0.0.1:{ports[i]}"], [relays[1 - i].endpoint]))
+            procs.append(subprocess.Popen(vl_onboard(MISSION, base, 1, key, conf, tmp_path / f"logs{i}"),
+                                          stdout=outs[i].open("w"), stderr=subprocess.STDOUT, cwd=ROOT,
+                                          env=dict(os.environ, PYTHONUNBUFFERED="1")))
+        wait_until(lambda: all("vl-onboard up" in o.read_text() for o in outs), 30, "both daemons in control",
+                   check=lambda: [p.poll() for p in procs] == [None, None] or pytest.fail(
+                       "a daemon exited:\n" + "\n".join(o.read_text()[-1500:] for o in outs)))
+        for r in relays:
+            r.restore()
+        wait_until(lambda: all(p.poll() is not None for p in procs), 15, "both daemons stopped")
+        stopped_at, sent = h.swarm.now, h.call(lambda: dict(v.stats.commands))
+        for p, o in zip(procs, outs, strict=True):
+            text = o.read_text()
+            lines = [ln for ln in text.splitlines() if ln.startswith("vl-onboard:")]
+            assert p.returncode == 1 and len(lines) == 1 and "started at the same time" in lines[0], text[-2000:]
+            assert "Traceback" not in text
+        wait_until(lambda: h.call(lambda: int(v.ap.mode)) == PlaneMode.RTL, 40 / SPEEDUP + 5, "RTL by the GCS failsafe")
+        assert h.swarm.now - stopped_at <= FAILSAFE_PARAMS["FS_LONG_TIMEOUT"] + 5.0
+        assert h.call(lambda: dict(v.stats.commands)) == sent  # nothing commands it any more
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for r in relays:
+            r.close()
+        h.stop()

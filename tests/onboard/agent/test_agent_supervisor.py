@@ -18,6 +18,7 @@ from onboard.agent.phases import AgentEvent, EventKind, Flag, Phase
 from onboard.agent.supervisor import (
     HEARTBEAT_FALLBACK_S,
     STOP_CONFIRM_S,
+    TWIN_TIE_SEQ,
     DaemonEvent,
     Supervisor,
     SupervisorConfig,
@@ -189,6 +190,21 @@ def test_the_later_of_two_twins_stops_and_the_earlier_reports_once(mission: Miss
     assert not v.stop and not earlier.passive and v.events[0].kind == DaemonEvent.TWIN_REPORT
     s = sup(mission)
     assert [s.twin_due(w) for w in (0.0, 0.5, 0.99, 1.0, 1.5, 2.0)] == [True, False, False, True, False, True]
+
+
+@pytest.mark.parametrize("other,ours", [(130, 100), (100, 130), (100, 100)])
+def test_twins_started_together_both_stop(mission: Mission, other: int, ours: int) -> None:
+    """Within TWIN_TIE_SEQ neither can tell which started first: whichever way the seqs lean,
+    both stop (the stop mode, not passive), so that two never fly on side by side."""
+    s = sup(mission)
+    v = s.twin(other, ours)
+    assert v.stop and s.twin_tie and not s.passive
+    assert [e.kind for e in v.events] == [DaemonEvent.TWIN_TIE] and "both stop" in v.events[0].text
+    assert sup(mission).twin(ours + TWIN_TIE_SEQ + 1, ours).events[0].kind == DaemonEvent.TWIN_YIELD
+    # A twin that refused at its start-up, only telling us (its states hold): we fly on.
+    s = sup(mission)
+    v = s.twin(other, ours, commanding=False)
+    assert not s.twin_tie and v.events[0].kind == (DaemonEvent.TWIN_YIELD if other > ours else DaemonEvent.TWIN_REPORT)
 
 
 def test_no_heartbeat_to_an_autopilot_outside_the_team_while_starting(mission: Mission) -> None:
