@@ -253,7 +253,7 @@ LATERAL_MODES = ("roll", "heading")
 
 
 @dataclass(frozen=True, slots=True)
-class AutopilotLink:
+class AutopilotSettings:
     """How accelerations become GUIDED commands, and how often they may be sent."""
 
     tau_speed: float = 3.0  # s, airspeed response time the conversion assumes
@@ -317,7 +317,7 @@ class Mission:
     gains: Gains = field(default_factory=Gains)
     safety: Safety = field(default_factory=Safety)
     transitions: Transitions = field(default_factory=Transitions)
-    autopilot: AutopilotLink = field(default_factory=AutopilotLink)
+    autopilot: AutopilotSettings = field(default_factory=AutopilotSettings)
     peers: PeerSettings = field(default_factory=PeerSettings)
     wind: WindSettings = field(default_factory=WindSettings)
 
@@ -567,9 +567,9 @@ def _build(doc: dict[str, Any]) -> Mission:
     # |p_1| from 0 to 1 alone spans K_1·N/2 of the potential (Eq. 1): an eps that wide accepts any pattern.
     _within(transitions.potential_eps, "transitions.potential_eps", 0.0, 0.5 * gains.K_pattern * team.n,
             "(half of K_pattern x N)")
-    autopilot = _dataclass(AutopilotLink, doc.get("autopilot", {}), "autopilot")
+    autopilot = _dataclass(AutopilotSettings, doc.get("autopilot", {}), "autopilot")
     optional = ("lateral", "velocity_filter_s")  # a string, and a filter that may be off
-    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotLink) if f.name not in optional))
+    _positive(autopilot, "autopilot", tuple(f.name for f in fields(AutopilotSettings) if f.name not in optional))
     _within(autopilot.velocity_filter_s, "autopilot.velocity_filter_s", 0.0, 5.0, "s")
     if autopilot.lateral not in LATERAL_MODES:
         raise MissionError(f"autopilot.lateral = {autopilot.lateral!r}: expected one of {', '.join(LATERAL_MODES)}")

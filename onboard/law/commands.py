@@ -24,7 +24,7 @@ from enum import StrEnum
 from typing import Any
 
 from onboard.law.coordination import Vector
-from onboard.mission import AutopilotLink, Envelope, G
+from onboard.mission import AutopilotSettings, Envelope, G
 
 
 class Setpoint(StrEnum):
@@ -62,7 +62,7 @@ def _deg360(a: float) -> float:
 
 def acceleration_to_command(
     acc: Vector, vel: Vector, airspeed: float, altitude: float,
-    envelope: Envelope, link: AutopilotLink, heading: float | None = None,
+    envelope: Envelope, link: AutopilotSettings, heading: float | None = None,
     turn_efficiency: float = 1.0,
 ) -> GuidedCommand:
     """Convert the horizontal acceleration ``acc`` (ENU m/s²) into a GUIDED command.
@@ -185,7 +185,7 @@ class CommandBudget:
     lost COMMAND does not leave the autopilot on a stale setpoint.
     """
 
-    def __init__(self, link: AutopilotLink, refresh_s: float = 3.0) -> None:
+    def __init__(self, link: AutopilotSettings, refresh_s: float = 3.0) -> None:
         self.link = link
         self.refresh_s = refresh_s
         self.sent = Sent()

@@ -37,7 +37,7 @@ from onboard.law.coordination import (
     potential_gradient,
     potential_gradient_naive,
 )
-from onboard.mission import AutopilotLink, Envelope, G
+from onboard.mission import AutopilotSettings, Envelope, G
 
 GAINS = PlainGains(K_r=1.0, K_rdot=2.0, K_rtheta=0.5, K_theta=1.0, K_thetadot=1.0, K_thetad=0.7)
 # For the linearisation every gain distinct, so that each entry of F (7) is identified.
@@ -664,7 +664,7 @@ def envelopes(draw):
 
 @st.composite
 def links(draw):
-    return AutopilotLink(tau_speed=draw(st.floats(0.1, 5.0)), tau_course=draw(st.floats(0.1, 5.0)))
+    return AutopilotSettings(tau_speed=draw(st.floats(0.1, 5.0)), tau_course=draw(st.floats(0.1, 5.0)))
 
 
 accel_component = st.one_of(st.floats(-60.0, 60.0), st.floats(-1e-12, 1e-12))
@@ -726,7 +726,7 @@ def test_command_without_a_track_flies_mid_envelope_along_the_acceleration(env, 
 def test_course_never_rounds_up_to_360():
     """A turn of one ulp to the left of north: (90 - 90.00000000000001) % 360 rounds to 360.0,
     which ArduPlane DENIES (heading >= 360)."""
-    env, link = Envelope(), AutopilotLink()
+    env, link = Envelope(), AutopilotSettings()
     for a in (2.2e-15, 2.5e-15, 3e-15):
         cmd = acceleration_to_command((-a, 0.0), (0.0, 15.0), 15.0, 60.0, env, link)
         assert 0.0 <= cmd.course_deg < 360.0
@@ -751,7 +751,7 @@ def run_budget(budget: CommandBudget, commands, rate_hz: float = 10.0, seconds: 
 
 @pytest.mark.parametrize("rate", [1.0, 2.5, 5.0, 15.0])
 def test_command_budget_never_exceeds_its_budget(rate):
-    link = AutopilotLink(max_commands_per_s=rate)
+    link = AutopilotSettings(max_commands_per_s=rate)
     rng = np.random.default_rng(int(rate * 10))
 
     def jumpy(i, t):  # every value far outside its deadband at every call: 30 wanted per second
@@ -771,7 +771,7 @@ def test_command_budget_never_exceeds_its_budget(rate):
 
 
 def test_command_budget_respects_the_deadbands():
-    link = AutopilotLink(max_commands_per_s=100.0)  # plenty: only the deadbands decide
+    link = AutopilotSettings(max_commands_per_s=100.0)  # plenty: only the deadbands decide
     budget = CommandBudget(link, refresh_s=3.0)
     rng = np.random.default_rng(3)
 
@@ -809,7 +809,7 @@ def test_command_budget_respects_the_deadbands():
 
 
 def test_command_budget_constant_command_and_course_wrap():
-    link = AutopilotLink(max_commands_per_s=15.0)
+    link = AutopilotSettings(max_commands_per_s=15.0)
     sent = run_budget(CommandBudget(link, refresh_s=3.0), lambda i, t: GuidedCommand(15.0, 359.6, 6.0, 80.0))
     for kind in ("course", "airspeed", "altitude"):
         assert [t for t, k, _ in sent if k == kind] == pytest.approx([3.0 * n for n in range(20)])
@@ -822,7 +822,7 @@ def test_command_budget_constant_command_and_course_wrap():
 
 
 def test_command_budget_sends_the_largest_relative_change_first():
-    link = AutopilotLink(max_commands_per_s=1.0)
+    link = AutopilotSettings(max_commands_per_s=1.0)
     b = CommandBudget(link)
     assert b.due(GuidedCommand(15.0, 90.0, 6.0, 80.0), 0.0) == ["course"]  # one token in the bucket
     assert len(b.due(GuidedCommand(15.0, 90.0, 6.0, 80.0), 1.0)) == 1
@@ -833,7 +833,7 @@ def test_command_budget_sends_the_largest_relative_change_first():
 
 
 def test_command_budget_below_one_command_per_second_still_sends():
-    link = AutopilotLink(max_commands_per_s=0.5)
+    link = AutopilotSettings(max_commands_per_s=0.5)
     sent = run_budget(CommandBudget(link), lambda i, t: GuidedCommand(15.0 + i % 2, 10.0 * (i % 7), 6.0, 80.0))
     assert 0.9 * 0.5 * 60 <= len(sent) <= 0.5 * 61
 

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from onboard.agent.interface import guided_command
 from onboard.law.commands import acceleration_to_command
 from onboard.law.wind import WindEstimator, air_velocity, ground_speed, speed_window, wind_from_meteo
-from onboard.mission import AutopilotLink, Envelope, MissionError, loads
+from onboard.mission import AutopilotSettings, Envelope, MissionError, loads
 from sitl.model import wind_components
 
 
@@ -81,7 +81,7 @@ def test_speed_window_and_ground_speed():
 def test_command_in_wind_is_about_the_air_velocity(ax, ay, heading, airspeed, wind, wdir):
     """With the heading known the airspeed changes by the acceleration along the heading, the
     command is a heading, and the same law as the ground-track command about the air velocity."""
-    env, link = Envelope(), AutopilotLink()
+    env, link = Envelope(), AutopilotSettings()
     ae, an = air_velocity(airspeed, heading)
     vel = (ae + wind * math.sin(wdir), an + wind * math.cos(wdir), 0.0)
     cmd = acceleration_to_command((ax, ay), vel, airspeed, 80.0, env, link, heading)
@@ -99,7 +99,7 @@ def test_command_in_wind_is_about_the_air_velocity(ax, ay, heading, airspeed, wi
 
 
 def test_calm_air_command_is_the_same_with_or_without_the_heading():
-    env, link = Envelope(), AutopilotLink()
+    env, link = Envelope(), AutopilotSettings()
     for h in (0.0, 1.0, -2.5):
         vel = (15.0 * math.sin(h), 15.0 * math.cos(h), 0.0)
         a = acceleration_to_command((1.0, -2.0), vel, 15.0, 80.0, env, link, h)
