@@ -111,8 +111,16 @@ class ModelParams:
     porpoise_step: float = 0.5  # m/s: the most one jump counts
     porpoise_tick: float = 0.1  # s: the demand's nominal update period (the daemon's 10 Hz)
     porpoise_tau: float = 4.0  # s, the activity's and the envelope's time constant
+    # s: a demand that repeats the airspeed flown up to this long ago is no news to TECS. The law
+    # computes its demand from the airspeed it was last told, which reaches the autopilot late: by
+    # 10-20 ms on ArduPlane at 1x, by 0.05-0.15 s of simulated time on the stub's real processes at
+    # 10x. Measured against the airspeed of the arrival instant, a demand following the swing that
+    # late jumped by L·dV/dt (0.6-0.8 m/s at 4 demands/s): the swing fed itself on the demo's
+    # circles of phases 1-2, calm on ArduPlane and in lockstep (no latency).
+    porpoise_latency: float = 0.1
 
 
+_LAGS = 10  # the latencies tried for a demand (FixedWingModel._swing): porpoise_latency in 10ths
 SLIP_GAIN = 0.21  # s: ArduPlane SITL's sideslip per roll rate (ModelParams.sideslip_gain)
 PORPOISE_CLIMB = 3.2  # m/s: ArduPlane SITL's vertical speed swing (ModelParams.porpoise_climb)
 
@@ -125,8 +133,9 @@ def slipping_params() -> ModelParams:
 
 def porpoising_params() -> ModelParams:
     """The fitted airframe with ArduPlane SITL's TECS porpoising under the formation law's speed
-    demands (docs/design.md): the one whose formation is as loose as ArduPlane's (phase-4 p95
-    1.2-2.2 m on examples/paper.toml against ArduPlane's 1.8-2.4; 0.2 without it)."""
+    demands (docs/design.md): the one whose formation is as loose as ArduPlane's in lockstep
+    (phase-4 p95 0.8-1.9 m on examples/paper.toml, seeds 0-3, against ArduPlane's 1.8-2.4; 0.2
+    without it). Not on the real-process stub at 10x: 0.6-2.1 m, the default airframe 1.1-1.3."""
     return ModelParams(porpoise_climb=PORPOISE_CLIMB)
 
 
@@ -216,8 +225,12 @@ class FixedWingModel:
         spread = self.params.porpoise_hz_spread
         self._swing_hz = self.params.porpoise_hz + float(self._swing_rng.uniform(-spread, spread))
         self.state.swing_phase = float(self._swing_rng.uniform(0.0, 2.0 * math.pi))
-        self._last_demand: float | None = None  # the airspeed demand last seen, and its speed error
-        self._last_err = 0.0
+        self._last_demand: float | None = None  # the airspeed demand last seen
+        # The airspeed flown over the last porpoise_latency s, (model time, m/s), and at the last
+        # demand the airspeeds porpoise_latency·k/_LAGS ago, k = 0.._LAGS.
+        self._swing_t = 0.0
+        self._v_hist: deque[tuple[float, float]] = deque()
+        self._last_v_lagged: list[float] = []
 
     def _delayed_bank(self, b_cmd: float, dt: float) -> float:
         """The bank command given ``roll_delay`` seconds ago."""
@@ -328,12 +341,24 @@ class FixedWingModel:
         p, s = self.params, self.state
         decay = math.exp(-dt / p.porpoise_tau)
         s.swing_drive *= decay
-        if c.airspeed != self._last_demand:  # a new demand: the speed error it hands TECS
-            err = c.airspeed - s.airspeed  # the swing included
-            if self._last_demand is not None:
-                jump = min(max(err - self._last_err, -p.porpoise_step), p.porpoise_step)
+        # The airspeed's history (the swing included), sampled at the step's start as the demand is.
+        self._swing_t = t = self._swing_t + dt
+        hist = self._v_hist
+        hist.append((t, s.airspeed))
+        while len(hist) > 2 and hist[1][0] <= t - p.porpoise_latency:
+            hist.popleft()
+        if c.airspeed != self._last_demand:  # a new demand: the move of the speed error it hands TECS
+            v_lagged = [self._airspeed_at(t - p.porpoise_latency * k / _LAGS) for k in range(_LAGS + 1)]
+            if self._last_demand is not None and self._last_v_lagged:
+                # The change of the demand less that of the airspeed it may have been computed from,
+                # the lag (0..porpoise_latency) that explains most of it: with no lag this is the
+                # speed error's jump, demand - airspeed at each arrival.
+                d_dem = c.airspeed - self._last_demand
+                jump = min((d_dem - (a - b) for a, b in zip(v_lagged, self._last_v_lagged, strict=True)),
+                           key=abs)
+                jump = min(max(jump, -p.porpoise_step), p.porpoise_step)
                 s.swing_drive += jump * jump
-            self._last_demand, self._last_err = c.airspeed, err
+            self._last_demand, self._last_v_lagged = c.airspeed, v_lagged
         target = 0.0
         if c.throttle and not c.takeoff:
             # The rms jump per tick: a steady jitter of x per tick holds drive at x²·tau/tick.
@@ -349,6 +374,19 @@ class FixedWingModel:
         v_ref = max(s.airspeed - s.swing_v, 1.0)
         v_swing = p.porpoise_speed * G * amp * math.cos(ph) / (omega * v_ref)
         return amp * math.sin(ph), amp * omega * math.cos(ph), v_swing
+
+    def _airspeed_at(self, t: float) -> float:
+        """The airspeed at model time ``t`` (the swing included), linear between the steps' samples:
+        the same whatever the step size."""
+        hist = self._v_hist
+        t0, v0 = hist[0]
+        if t <= t0:
+            return v0
+        for t1, v1 in hist:
+            if t1 >= t:
+                return v0 + (v1 - v0) * (t - t0) / (t1 - t0) if t1 > t0 else v1
+            t0, v0 = t1, v1
+        return v0
 
     def _step_ground(self, dt: float) -> None:
         """Ground roll along the heading; lift-off at airspeed_min with throttle and climb."""

@@ -7,7 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from sitl.model import FixedWingModel, G, ModelParams, porpoising_params, turn_radius, wind_components
+from sitl.model import (
+    PORPOISE_CLIMB,
+    FixedWingModel,
+    G,
+    ModelParams,
+    porpoising_params,
+    turn_radius,
+    wind_components,
+)
 
 
 def airborne(**kw) -> FixedWingModel:
@@ -222,3 +230,57 @@ def test_porpoising_is_seeded() -> None:
     a = _fly_porpoise(porpoising_params(), jitter=1.0, seconds=30.0)[0]
     b = _fly_porpoise(porpoising_params(), jitter=1.0, seconds=30.0)[0]
     assert np.array_equal(a, b)
+
+
+def _swing_under(demands: list[float], dt: float, offset: float = 0.0, latency: float | None = None,
+                 swinging: bool = False) -> float:
+    """Mean swing amplitude (m/s) over the last 20 s of a level flight at 15 m/s handed a new speed
+    demand every 0.1 s from ``offset`` s on, stepped at ``dt``: ``demands[k]``, or with ``latency``
+    the airspeed flown that long before (a law following the airspeed through a late link).
+    ``swinging`` starts it in the full swing."""
+    m = airborne(params=porpoising_params(), swing_seed=1)
+    m.state.airspeed = m.cmd.airspeed = 15.0
+    if swinging:
+        m.state.swing_amp = PORPOISE_CLIMB
+        m.state.swing_drive = 0.3**2 * m.params.porpoise_tau / m.params.porpoise_tick
+    past: list[tuple[float, float]] = [(0.0, 15.0)]
+    n = round(len(demands) * 0.1 / dt)
+    amps = []
+    for i in range(n):
+        t = i * dt
+        k = math.floor((t - offset) / 0.1 + 1e-9)  # the demands that have arrived by t
+        if 0 <= k < len(demands):
+            if latency is None:
+                m.cmd.airspeed = demands[k]
+            else:
+                seen = [v for tv, v in past if tv <= offset + k * 0.1 - latency + 1e-9]
+                v_seen = seen[-1] if seen else 15.0
+                if abs(v_seen - m.cmd.airspeed) > 0.2:  # the CommandBudget's deadband
+                    m.cmd.airspeed = v_seen
+        m.step(dt)
+        past.append((t + dt, m.state.airspeed))
+        if t >= len(demands) * 0.1 - 20.0:
+            amps.append(m.state.swing_amp)
+    return float(np.mean(amps))
+
+
+def test_swing_is_independent_of_the_step_and_of_the_demands_arrival() -> None:
+    """The same speed demands (the formation law's tick-to-tick jitter, 0.3 m/s rms) give the same
+    swing whether the model is stepped at 0.1 s (the lockstep tick), 0.01 s, or at uneven steps
+    with the demands arriving between the lockstep's steps (the MAVLink stub's real processes)."""
+    rng = np.random.default_rng(3)
+    demands = list(15.0 + 0.3 * rng.standard_normal(600))
+    ref = _swing_under(demands, 0.1)
+    assert ref == pytest.approx(PORPOISE_CLIMB, rel=0.2)
+    assert _swing_under(demands, 0.01) == pytest.approx(ref, rel=0.1)
+    assert _swing_under(demands, 0.01, offset=0.05) == pytest.approx(ref, rel=0.1)
+    assert _swing_under(demands, 0.025, offset=0.0375) == pytest.approx(ref, rel=0.1)
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.1, 0.15])
+def test_a_demand_following_the_airspeed_late_does_not_feed_the_swing(latency: float) -> None:
+    """A demand that repeats the airspeed the law was told (the circles of phases 1-2), however late
+    it arrives (the real processes at 10x: 0.05-0.15 s of simulated time), lets a swing die out:
+    measured against the airspeed at its arrival it jumped by latency·dV/dt, and the demo's swing
+    fed itself on its circles."""
+    assert _swing_under([15.0] * 600, 0.02, latency=latency, swinging=True) < 0.3
