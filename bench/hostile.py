@@ -45,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 
 from protocol.keys import write_key_file  # noqa: E402
 from protocol.shared.zenoh_session import loopback_config_text  # noqa: E402
+from sitl.arduplane import failsafe_params  # noqa: E402
 from sitl.ports import free_ports  # noqa: E402
 
 MISSION = ROOT / "examples" / "paper.toml"
@@ -198,7 +199,8 @@ def mission(n: int, speedup: float, flood: bool, tmp: Path) -> dict[str, Any]:
     m = load(MISSION)
     base = free_ports(n, step=10)[0]
     truth = TruthRecorder()
-    swarm = Swarm(n, base_port=base, speedup=speedup, truth=truth)
+    # The GCS failsafe vl-onboard requires (it refuses to fly without), as the demo sets it.
+    swarm = Swarm(n, base_port=base, speedup=speedup, truth=truth, params=failsafe_params(speedup))
     h = start_in_thread(swarm)
     key_file = tmp / "swarm.key"
     write_key_file(key_file)
