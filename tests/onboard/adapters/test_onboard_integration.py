@@ -23,7 +23,8 @@ from support import PAPER, ROOT, vl_onboard, wait_until
 
 from onboard.mission import load
 from protocol.ardupilot import MavCmd, PlaneMode
-from protocol.commander import Commander
+from protocol.commander import Commander, CommandResult
+from protocol.flags import Flag
 from protocol.freshness import FreshnessConfig
 from protocol.keys import write_key_file
 from protocol.messages import AckResult, CommandCode
@@ -92,6 +93,19 @@ class Team:
     def phases(self) -> dict[int, int]:
         return {k: s.phase for k, s in self.cmd.states().items()}
 
+    def go_when_ready(self) -> CommandResult:
+        """Wait for every agent ready in phase 1, then the operator's go to all of them."""
+        wait_until(lambda: len(self.phases()) == N and all(
+            s.phase == 1 and s.flags & Flag.READY for s in self.cmd.states().values()),
+            timeout=600 / self.speedup + 60, what="every agent ready in phase 1", check=self.alive)
+        return self.cmd.send(CommandCode.GO, range(1, N + 1), timeout=10.0)
+
+    def __enter__(self) -> Team:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def close(self) -> None:
         self.cmd.__exit__(None, None, None)
         self.session.close()
@@ -103,21 +117,14 @@ class Team:
 
 @pytest.fixture
 def team(tmp_path: Path) -> Iterator[Team]:
-    t = Team(tmp_path)
-    try:
+    with Team(tmp_path) as t:
         yield t
-    finally:
-        t.close()
 
 
 @pytest.mark.exclusive
 def test_three_daemons_fly_the_mission_to_phase_4(team: Team) -> None:
     m = team.mission
-    ready = 4  # Flag.READY
-    wait_until(lambda: len(team.phases()) == N and all(
-        s.phase == 1 and s.flags & ready for s in team.cmd.states().values()),
-        timeout=600 / SPEEDUP + 60, what="every agent ready in phase 1", check=team.alive)
-    res = team.cmd.send(CommandCode.GO, range(1, N + 1), timeout=10.0)
+    res = team.go_when_ready()
     assert not res.missing and all(a.result == AckResult.ACCEPTED for a in res.acks.values())
     wait_until(lambda: all(p == 4 for p in team.phases().values()) and len(team.phases()) == N,
                timeout=900 / SPEEDUP + 60, what="every agent in phase 4", check=team.alive)
@@ -177,11 +184,8 @@ def team5(tmp_path: Path) -> Iterator[Team]:
     """The team at 5x: a daemon's restart (Python, Zenoh, the preflight, 1.5 s listening for a
     twin: about 4.5 s of wall time) then takes 23 s of the swarm's time, within the 45 s its
     peers keep a silent member's slot (at 10x it took 47 s and the peers had dropped it)."""
-    t = Team(tmp_path, speedup=5.0)
-    try:
+    with Team(tmp_path, speedup=5.0) as t:
         yield t
-    finally:
-        t.close()
 
 
 @pytest.mark.exclusive
@@ -189,11 +193,7 @@ def test_a_daemon_killed_and_restarted_in_flight_rejoins_without_phase_0(team5: 
     """A restart in flight: the restarted daemon takes GUIDED where the aircraft is and the
     team's phase and epoch from its peers' states; no WP0 leg, no take-off."""
     team, speedup = team5, team5.speedup
-    ready = 4  # Flag.READY
-    wait_until(lambda: len(team.phases()) == N and all(
-        s.phase == 1 and s.flags & ready for s in team.cmd.states().values()),
-        timeout=600 / speedup + 60, what="every agent ready in phase 1", check=team.alive)
-    res = team.cmd.send(CommandCode.GO, range(1, N + 1), timeout=10.0)
+    res = team.go_when_ready()
     assert not res.missing
     wait_until(lambda: all(p >= 3 for p in team.phases().values()), timeout=600 / speedup + 60,
                what="every agent in phase 3", check=team.alive)
