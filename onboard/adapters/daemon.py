@@ -311,7 +311,9 @@ class Daemon:
         which of the two stops)."""
         if self.peers is None or not self.sup.twin_due(wall):
             return
-        v = self.sup.twin(self.peers.twin(count=TWIN_COUNT), self.peers.seq, commanding=not self.peers.twin_holds())
+        seqs = self.peers.twin_seqs(count=TWIN_COUNT)
+        v = self.sup.twin(None if seqs is None else seqs[0], self.peers.seq if seqs is None else seqs[1],
+                          commanding=not self.peers.twin_holds())
         self._emit(v.events)
         if v.stop:
             self.stop.set()

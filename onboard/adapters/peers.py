@@ -222,7 +222,7 @@ class PeerLink:
         # never sent: another vl-onboard with our sysid (monotonic time seen, its seq).
         self._sent: dict[int, int] = {}  # seq -> time_ms of our recent states
         self._sent_order: deque[int] = deque()
-        self._twins: deque[tuple[float, int, bool]] = deque(maxlen=_MAX_QUEUED)  # (wall, seq, holds)
+        self._twins: deque[tuple[float, int, bool, int]] = deque(maxlen=_MAX_QUEUED)  # (wall, seq, holds, time_ms)
         self._logs = LogLimiter(_LOG_EVERY_S)
         self._given_session = session
         self._session: Any | None = None
@@ -567,7 +567,7 @@ class PeerLink:
             fresh = abs(msg.time_ms - now * 1000) <= self.config.stale_s * 1000 + _TWIN_SLACK_MS
             if isinstance(msg, AgentState) and msg.sysid == self.config.sysid and fresh \
                     and self._sent.get(msg.seq) != msg.time_ms:
-                self._twins.append((time.monotonic(), msg.seq, bool(msg.flags & Flag.HOLD)))
+                self._twins.append((time.monotonic(), msg.seq, bool(msg.flags & Flag.HOLD), msg.time_ms))
 
     def twin(self, window_s: float = 5.0, count: int = 3) -> int | None:
         """Another daemon publishing our sysid: the highest seq it sent within ``window_s``
@@ -576,8 +576,23 @@ class PeerLink:
         Seqs count up from the start, so the daemon with the lower seq is the later one."""
         t = time.monotonic()
         with self._lock:
-            seen = [q for w, q, _ in self._twins if t - w <= window_s]
+            seen = [q for w, q, _, _ in self._twins if t - w <= window_s]
         return max(seen) if len(seen) >= count else None
+
+    def twin_seqs(self, window_s: float = 5.0, count: int = 3) -> tuple[int, int] | None:
+        """The twin's highest seq (as :meth:`twin`) and ours at the same autopilot time, or None.
+
+        Both daemons stamp their states with the one autopilot's time, so the two seqs of one
+        stamp compare their starts. Our seq now would not: the twin's state is a latency old, and
+        at 10x that is tens of seqs, by which each of two twins saw the other as the later."""
+        t = time.monotonic()
+        with self._lock:
+            seen = [(q, ms) for w, q, _, ms in self._twins if t - w <= window_s]
+            if len(seen) < count:
+                return None
+            q, ms = max(seen)
+            ours = [s for s, sent_ms in self._sent.items() if sent_ms <= ms]
+            return q, max(ours) if ours else min(self._sent, default=self._seq)
 
     def twin_holds(self, window_s: float = 5.0) -> bool:
         """Whether every state of the twin within ``window_s`` says it holds (Flag.HOLD): it
@@ -585,7 +600,7 @@ class PeerLink:
         to be reported."""
         t = time.monotonic()
         with self._lock:
-            holds = [h for w, _, h in self._twins if t - w <= window_s]
+            holds = [h for w, _, h, _ in self._twins if t - w <= window_s]
         return bool(holds) and all(holds)
 
     @property

@@ -39,6 +39,9 @@ pytestmark = pytest.mark.integration
 
 MISSION = PAPER
 SPEEDUP = 10.0
+# The twins started together fly slower: the start-ups of two processes differ by tenths of a
+# wall second, which at 10x is seconds of autopilot time, near the tie's TWIN_TIE_SEQ.
+TWIN_SPEEDUP = 3.0
 GUIDED_CHANGE = (MavCmd.GUIDED_CHANGE_SPEED, MavCmd.GUIDED_CHANGE_ALTITUDE, MavCmd.GUIDED_CHANGE_HEADING)
 # ArduPlane's GCS failsafe as the README has operators set it: heartbeats from MAV_GCS_SYSID
 # (the daemon's --gcs-sysid, 255) feed it; FS_LONG_TIMEOUT s without one -> FS_LONG_ACTN 1, RTL.
@@ -150,8 +153,11 @@ def test_sigterm_leaves_the_aircraft_in_loiter(flight: Flight) -> None:
     modes = flight.call(lambda: [(t, m) for t, m in ap.modes if t >= t_term])
     assert [m for _, m in modes] == [PlaneMode.LOITER, PlaneMode.RTL], modes
     assert ap.failsafe and timeout <= modes[1][0] - last_hb <= timeout + 1.0
+    # The summary is written at the stop, after the last tick (how many ticks that is depends on
+    # the machine's load: 2-10 a simulated second at 10x).
     summary = json.loads((flight.logs / "daemon-1.json").read_text())
-    assert summary["ticks"] > 100 and summary["phases"][-1][0] == 1
+    rows = (flight.logs / "ticks-1.csv").read_text().splitlines()[1:]
+    assert summary["ticks"] == len(rows) > 0 and summary["phases"][-1][0] == 1
 
 
 def test_sigterm_with_on_stop_rtl_leaves_the_aircraft_in_rtl(tmp_path: Path) -> None:
@@ -483,7 +489,7 @@ def test_two_daemons_started_together_on_one_sysid_both_stop(tmp_path: Path) -> 
     can tell which came first, and both stop in one line: no two controllers fly on side by
     side, and the aircraft, no longer heartbeated, is left to its GCS failsafe (RTL)."""
     base = free_ports(1)[0]
-    h = start_in_thread(Swarm(1, base_port=base, speedup=SPEEDUP, params=FAILSAFE_PARAMS))
+    h = start_in_thread(Swarm(1, base_port=base, speedup=TWIN_SPEEDUP, params=FAILSAFE_PARAMS))
     v = h.swarm.vehicle(1)
     key = tmp_path / "swarm.key"
     write_key_file(key)
@@ -503,6 +509,8 @@ def test_two_daemons_started_together_on_one_sysid_both_stop(tmp_path: Path) -> 
         wait_until(lambda: all("vl-onboard up" in o.read_text() for o in outs), 30, "both daemons in control",
                    check=lambda: [p.poll() for p in procs] == [None, None] or pytest.fail(
                        "a daemon exited:\n" + "\n".join(o.read_text()[-1500:] for o in outs)))
+        # Armed and taking off, so that what the aircraft is left to is its failsafe in flight.
+        wait_until(lambda: h.call(lambda: v.ap.armed), 40 / TWIN_SPEEDUP + 5, "the aircraft armed")
         for r in relays:
             r.restore()
         wait_until(lambda: all(p.poll() is not None for p in procs), 15, "both daemons stopped")
@@ -512,7 +520,7 @@ def test_two_daemons_started_together_on_one_sysid_both_stop(tmp_path: Path) -> 
             lines = [ln for ln in text.splitlines() if ln.startswith("vl-onboard:")]
             assert p.returncode == 1 and len(lines) == 1 and "started at the same time" in lines[0], text[-2000:]
             assert "Traceback" not in text
-        wait_until(lambda: h.call(lambda: int(v.ap.mode)) == PlaneMode.RTL, 40 / SPEEDUP + 5, "RTL by the GCS failsafe")
+        wait_until(lambda: h.call(lambda: int(v.ap.mode)) == PlaneMode.RTL, 40 / TWIN_SPEEDUP + 5, "RTL by the GCS failsafe")
         assert h.swarm.now - stopped_at <= FAILSAFE_PARAMS["FS_LONG_TIMEOUT"] + 5.0
         assert h.call(lambda: dict(v.stats.commands)) == sent  # nothing commands it any more
     finally:

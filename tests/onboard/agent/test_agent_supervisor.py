@@ -176,7 +176,7 @@ def test_health_bits(mission: Mission, tick0: Tick) -> None:
     assert s.health(True, True, True) == Health.ARMED | Health.TELEMETRY | Health.POSITION | Health.COMMANDING
     s.end_tick(0.1, 0.1, own(), at(tick0, commanding=False))
     assert s.health(True, True, False) == Health.ARMED | Health.TELEMETRY
-    s.twin(9, 100)
+    s.twin(9, 900)
     assert s.health(False, True, True) & Health.DUPLICATE
 
 
