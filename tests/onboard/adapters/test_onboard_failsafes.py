@@ -520,7 +520,8 @@ def test_two_daemons_started_together_on_one_sysid_both_stop(tmp_path: Path) -> 
             lines = [ln for ln in text.splitlines() if ln.startswith("vl-onboard:")]
             assert p.returncode == 1 and len(lines) == 1 and "started at the same time" in lines[0], text[-2000:]
             assert "Traceback" not in text
-        wait_until(lambda: h.call(lambda: int(v.ap.mode)) == PlaneMode.RTL, 40 / TWIN_SPEEDUP + 5, "RTL by the GCS failsafe")
+        wait_until(lambda: h.call(lambda: int(v.ap.mode)) == PlaneMode.RTL, 40 / TWIN_SPEEDUP + 5,
+                   "RTL by the GCS failsafe")
         assert h.swarm.now - stopped_at <= FAILSAFE_PARAMS["FS_LONG_TIMEOUT"] + 5.0
         assert h.call(lambda: dict(v.stats.commands)) == sent  # nothing commands it any more
     finally:
