@@ -48,7 +48,7 @@ from sitl.arduplane import (
 )
 from sitl.cli_vehicles import _count, _port, _positive
 from sitl.hostile import HostilePeer
-from sitl.model import AIRFRAME_HELP, AIRFRAMES
+from sitl.model import AIRFRAME_HELP, AIRFRAMES, DEFAULT_AIRFRAME
 from sitl.report import record_from_logs
 from sitl.truth import TruthRecorder
 
@@ -74,7 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add a hostile peer: garbage, forged and replayed messages, a forged go")
     p.add_argument("--wind", default=None, metavar="SPEED,DIR", help="passed to the vehicles")
     p.add_argument("--gps-noise", default=None, metavar="SIGMA", help="passed to the vehicles")
-    p.add_argument("--airframe", choices=tuple(AIRFRAMES), default="arduplane",
+    p.add_argument("--airframe", choices=tuple(AIRFRAMES), default=DEFAULT_AIRFRAME,
                    help="the stub vehicles' airframe (not with --arduplane): " + AIRFRAME_HELP)
     p.add_argument("--timeout", type=_positive, default=1500.0, metavar="S",
                    help="give up after S simulated seconds (default 1500)")
@@ -301,7 +301,7 @@ class Demo:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.arduplane and args.airframe != "arduplane":
+    if args.arduplane and args.airframe != DEFAULT_AIRFRAME:
         print(f"vl-sitl demo: --airframe {args.airframe} is the stub's: ArduPlane SITL flies its own", file=sys.stderr)
         return 2
     if args.arduplane:

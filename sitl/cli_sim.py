@@ -10,7 +10,7 @@ from onboard.mission import MissionError, load
 from sitl.cli_vehicles import _count, _nonneg, _wind, _wrap
 from sitl.faults import parse_at
 from sitl.links import LinkPlan, parse_cut, parse_outage, parse_partition, plan_sysids
-from sitl.model import AIRFRAME_HELP, AIRFRAMES
+from sitl.model import AIRFRAME_HELP, AIRFRAMES, DEFAULT_AIRFRAME
 from sitl.sim import SimConfig, Simulation, team_mission
 
 HELP = "fly a mission file in lockstep (vehicles + the daemon's core + an in-memory peer bus)"
@@ -43,7 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--outage", type=_wrap(parse_outage), action="append", default=[], metavar="T1-T2",
                    help="no agent hears any other from T1 to T2")
     p.add_argument("--no-auto-go", action="store_true", help="do not give the operator's go")
-    p.add_argument("--airframe", choices=tuple(AIRFRAMES), default="arduplane", help=AIRFRAME_HELP)
+    p.add_argument("--airframe", choices=tuple(AIRFRAMES), default=DEFAULT_AIRFRAME, help=AIRFRAME_HELP)
     p.add_argument("--max-time", type=_wrap(_nonneg), default=1500.0, metavar="S", help="simulated limit")
     p.add_argument("--out", required=True, metavar="DIR", help="where report.json and truth.csv go")
 

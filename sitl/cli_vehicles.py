@@ -13,7 +13,7 @@ import sys
 from protocol.shared.cliargs import positive as _positive
 from sitl.faults import FaultPlan, parse_at, parse_glitch, parse_gps_loss, parse_loss
 from sitl.mavlink_server import Swarm
-from sitl.model import AIRFRAME_HELP, AIRFRAMES
+from sitl.model import AIRFRAME_HELP, AIRFRAMES, DEFAULT_AIRFRAME
 from sitl.truth import TruthRecorder
 
 HELP = "N simulated ArduPlane-like vehicles: vehicle i on TCP 127.0.0.1:BASE+10*i, sysid i+1"
@@ -114,7 +114,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gps-noise", type=_nonneg, default=0.0, metavar="SIGMA",
                    help="GPS horizontal noise standard deviation, m")
     p.add_argument("--seed", type=int, default=0, help="random seed (noise, packet loss)")
-    p.add_argument("--airframe", choices=tuple(AIRFRAMES), default="arduplane", help=AIRFRAME_HELP)
+    p.add_argument("--airframe", choices=tuple(AIRFRAMES), default=DEFAULT_AIRFRAME, help=AIRFRAME_HELP)
     p.add_argument("--settle", type=_nonneg, default=20.0, metavar="S",
                    help="estimator settle time after boot, simulated s (default 20; "
                         "arming is possible 5 s later)")

@@ -99,15 +99,16 @@ class ModelParams:
     # 0.04-0.14) hands TECS the same, small error each time, and a speed step one jump (no cycle
     # seen in ArduPlane's speed steps). Each jump counts at most porpoise_step; the rms per
     # porpoise_tick over porpoise_tau takes the amplitude from 0 at porpoise_quiet to
-    # porpoise_climb at porpoise_loud. Off (0) by default (porpoising_params): the lockstep tests
-    # and the fault matrix are judged on the calm airframe.
+    # porpoise_climb at porpoise_loud (fitted on the mission's phase-4 vertical speed, 2.2 m/s rms
+    # as ArduPlane's). Off (0) in ModelParams() (porpoising_params has it): the lockstep tests and
+    # the fault matrix are judged on the calm airframe.
     porpoise_climb: float = 0.0  # m/s, amplitude of the vertical speed swing (PORPOISE_CLIMB)
     porpoise_hz: float = 0.83  # Hz, the mean of the cycle's frequency
     porpoise_hz_spread: float = 0.06  # Hz: each aircraft's frequency within ± this of the mean
     porpoise_walk: float = 0.5  # rad/sqrt(s), random walk of the phase (the cycle is no clock)
     porpoise_speed: float = 2.0  # airspeed swing per the height swing's g·h/V (throttle adds to pitch)
     porpoise_quiet: float = 0.1  # m/s, rms jump of the speed error per tick: no swing below
-    porpoise_loud: float = 0.25  # m/s rms per tick: the full swing above
+    porpoise_loud: float = 0.18  # m/s rms per tick: the full swing above
     porpoise_step: float = 0.5  # m/s: the most one jump counts
     porpoise_tick: float = 0.1  # s: the demand's nominal update period (the daemon's 10 Hz)
     porpoise_tau: float = 4.0  # s, the activity's and the envelope's time constant
@@ -133,9 +134,9 @@ def slipping_params() -> ModelParams:
 
 def porpoising_params() -> ModelParams:
     """The fitted airframe with ArduPlane SITL's TECS porpoising under the formation law's speed
-    demands (docs/design.md): the one whose formation is as loose as ArduPlane's in lockstep
-    (phase-4 p95 0.8-1.9 m on examples/paper.toml, seeds 0-3, against ArduPlane's 1.8-2.4; 0.2
-    without it). Not on the real-process stub at 10x: 0.6-2.1 m, the default airframe 1.1-1.3."""
+    demands (docs/design.md), the command lines' default: on examples/paper.toml, seeds 0-7, its
+    phases last as long as ArduPlane's (within 10 % on average) and its formation is as loose
+    (phase-4 p95 mean 1.98 m against ArduPlane's 2.0; 0.2 without the swing)."""
     return ModelParams(porpoise_climb=PORPOISE_CLIMB)
 
 
@@ -147,14 +148,21 @@ def ideal_params() -> ModelParams:
                        energy_exchange=0.0, porpoise_climb=0.0)
 
 
-#: The stub's airframes by name (``vl-sitl sim|vehicles|demo --airframe``): the one fitted to
-#: ArduPlane SITL, the same with ArduPlane's sideslip in rolls, with its TECS porpoising, or ideal.
+#: The stub's airframes by name (``vl-sitl sim|vehicles|demo --airframe``). ``arduplane``, what
+#: the command lines fly by default, is the one that behaves as ArduPlane SITL does under the
+#: formation: fitted to it, with its TECS porpoising (porpoising_params). ``calm`` is the same
+#: without the porpoising (ModelParams(), what the library's Simulation and Swarm fly unless
+#: told): the lockstep tests judge the laws and the fault matrix on it, where a seeded swing
+#: would blur the bounds they measure. ``slip`` is the calm one with ArduPlane's sideslip in
+#: rolls; ``ideal`` the coordinated airframe the stub was before it was fitted.
 AIRFRAMES: dict[str, Callable[[], ModelParams]] = {
-    "arduplane": ModelParams, "slip": slipping_params, "porpoise": porpoising_params, "ideal": ideal_params,
+    "arduplane": porpoising_params, "calm": ModelParams, "slip": slipping_params, "ideal": ideal_params,
 }
-AIRFRAME_HELP = ("the stub fitted to ArduPlane SITL (default), the same with ArduPlane's sideslip in rolls "
-                 "(slip), the same with ArduPlane's TECS porpoising under the formation law's speed demands "
-                 "(porpoise: a formation as loose as ArduPlane's), or the ideal coordinated airframe")
+DEFAULT_AIRFRAME = "arduplane"
+AIRFRAME_HELP = ("the stub fitted to ArduPlane SITL, with its TECS porpoising under the formation's speed "
+                 "demands (arduplane, the default: a formation as loose as ArduPlane's), the same without the "
+                 "porpoising (calm), the calm one with ArduPlane's sideslip in rolls (slip), or the ideal "
+                 "coordinated airframe")
 
 
 @dataclass(slots=True)

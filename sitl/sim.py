@@ -63,10 +63,10 @@ class SimConfig:
     max_time: float = 1500.0
     tail_s: float = 10.0  # flown after the route is complete
     hold_s: float = 120.0  # flown with every live agent alone and holding (safety.lone = "hold")
-    # The stub fitted to ArduPlane SITL, "slip" the same with ArduPlane's sideslip in rolls
-    # (sitl.model.slipping_params), "porpoise" with ArduPlane's TECS porpoising, whose formation
-    # is as loose as ArduPlane's (sitl.model.porpoising_params), or "ideal" (sitl.model.ideal_params).
-    airframe: str = "arduplane"
+    # A name of sitl/model.py AIRFRAMES. "calm" (the stub fitted to ArduPlane SITL without its TECS
+    # porpoising) unless told: the lockstep tests judge the laws on it; `vl-sitl sim` flies
+    # "arduplane" (the porpoising too, a formation as loose as ArduPlane's) unless told.
+    airframe: str = "calm"
     links: LinkPlan = field(default_factory=LinkPlan)  # the peer bus's link faults (sitl/links.py)
     membership: Rules | None = None  # the agreed-team rules (onboard/agent/membership.py); None: the default
     faults: tuple[DaemonFault, ...] = ()  # the daemon-side faults (sitl/faults.py)
