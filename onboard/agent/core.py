@@ -58,6 +58,7 @@ class AgentCore:
     turn: TurnEfficiency = field(init=False)
     _last_mode: int | None = None
     _vel_f: tuple[float, float, float, float] | None = None  # (t, ve, vn, vu) of the velocity filter
+    _patterns: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         if self.sysid not in self.mission.team.sysids:
@@ -98,9 +99,9 @@ class AgentCore:
         # closest approach (a lagged velocity let two aircraft on one layer close to 7 m); the
         # laws fly the filtered one.
         raw_vel = own.vel
-        own = replace(own, vel=self._filtered_velocity(now, own))
-        air = (own.vel[0] - w[0], own.vel[1] - w[1], own.vel[2]) if self.wind.valid else own.vel
-        kin = Kinematics(own.pos, own.vel)
+        vel = self._filtered_velocity(now, own)
+        air = (vel[0] - w[0], vel[1] - w[1], vel[2]) if self.wind.valid else vel
+        kin = Kinematics(own.pos, vel)
         d = self.manager.step(now, kin, peers, command, takeoff_done)
         zero = np.zeros(2)
         if d.phase == Phase.TAKEOFF or own.mode != PlaneMode.GUIDED or not own.position_valid:
@@ -113,7 +114,7 @@ class AgentCore:
 
         s = d.setting
         k = s.members.index(self.sysid)
-        K = co.pattern_gains(s.M, m.gains.K_pattern)
+        K, K_max = self._pattern(s.M)
         constraint = None
         if s.constraint is not None:
             constraint = (s.members.index(s.constraint[0]), s.constraint[1])
@@ -126,12 +127,11 @@ class AgentCore:
         )[0]
         if s.M > 1 and len(s.members) > 1:
             pol = d.cache.polar if d.cache is not None else co.polar(d.team_pos - d.vl.pos, d.team_vel - d.vl.vel)
-            acc = acc + co.tie_break_acceleration(float(pol[0][k]), pol[1], k, float(np.max(np.abs(K))),
-                                                  m.gains.K_theta)
+            acc = acc + co.tie_break_acceleration(float(pol[0][k]), pol[1], k, K_max, m.gains.K_theta)
         if s.omega0 != 0.0:
             if m.gains.simplified:
                 acc = _turn_feedforward(acc, d.team_pos[k] - d.vl.pos, d.team_vel[k] - d.vl.vel, s.omega0)
-            acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(own.vel[:2]) - d.vl.vel, s.omega0,
+            acc = _turn_back(acc, d.team_pos[k] - d.vl.pos, np.asarray(vel[:2]) - d.vl.vel, s.omega0,
                              V0, m.autopilot.tau_course)
         if d.cache is not None and d.cache.peer_pos is not None:
             others, others_vel = d.cache.peer_pos, d.cache.peer_vel
@@ -147,14 +147,22 @@ class AgentCore:
         )
         total = acc + avoid
         cmd = acceleration_to_command(
-            total, air if by_roll else own.vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope,
+            total, air if by_roll else vel, own.airspeed, m.origin.alt + m.altitude_of(self.sysid), m.envelope,
             m.autopilot, None if by_roll else own.heading, self.turn.value,
         )
         for kind in self.budget.due(cmd, now, course=not by_roll):
             actions.append(guided_command(kind, cmd))
         if by_roll:
             actions.append(AttitudeTarget(cmd.roll))
-        return Tick(d, total, avoid, cmd, tuple(actions), True, self.turn.value, own.vel)
+        return Tick(d, total, avoid, cmd, tuple(actions), True, self.turn.value, vel)
+
+    def _pattern(self, M: int) -> tuple[np.ndarray, float]:
+        """The potential's gains K_1..K_M and their largest magnitude, the same every tick."""
+        got = self._patterns.get(M)
+        if got is None:
+            K = co.pattern_gains(M, self.mission.gains.K_pattern)
+            got = self._patterns[M] = (K, float(np.max(np.abs(K))))
+        return got
 
     def _filtered_velocity(self, now: float, own: OwnState) -> tuple[float, float, float]:
         """The velocity the laws fly on: ``own.vel`` low-passed over ``autopilot.velocity_filter_s``.

@@ -105,6 +105,25 @@ class Membership:
     epoch: int | None = None
     last_heard: dict[int, float] = field(default_factory=dict)
     offsets: dict[int, _Offset] = field(default_factory=dict)
+    # Per tick the masks name the same few sets: mask_of and members_of are O(team) each.
+    _masks: dict[frozenset[int], int] = field(default_factory=dict, repr=False)
+    _named: dict[int, tuple[int, ...]] = field(default_factory=dict, repr=False)
+
+    def _mask_of(self, sysids: frozenset[int]) -> int:
+        mask = self._masks.get(sysids)
+        if mask is None:
+            if len(self._masks) > 64:  # sets that come and go (lossy links): keep it small
+                self._masks.clear()
+            mask = self._masks[sysids] = mask_of(sysids, self.team_ids)
+        return mask
+
+    def _members_of(self, mask: int) -> tuple[int, ...]:
+        named = self._named.get(mask)
+        if named is None:
+            if len(self._named) > 64:
+                self._named.clear()
+            named = self._named[mask] = members_of(mask, self.team_ids)
+        return named
 
     @property
     def on(self) -> bool:
@@ -118,7 +137,7 @@ class Membership:
         """The team for this tick from the live peers (columns of the same length): their
         sysids, phases, epochs and published masks (-1 for a team mask not published: it takes
         everyone in; 0 for a heard mask not published), and where they are (ENU, m)."""
-        ids = [int(s) for s in sysid]
+        ids = np.asarray(sysid, dtype=np.int64).tolist()
         heard_all = frozenset(ids) | {self.sysid}
         on_circle = peer_phase >= 1
         me = 1 << self.team_ids.index(self.sysid) if self.sysid in self.team_ids[:MAX_TEAM] else 0
@@ -126,7 +145,7 @@ class Membership:
         prev = self.team or frozenset((self.sysid,))
         if not self.on or phase <= 1:
             real = on_circle
-            team = frozenset(s for s, ok in zip(ids, real, strict=True) if ok) | {self.sysid}
+            team = frozenset(s for s, ok in zip(ids, real.tolist(), strict=True) if ok) | {self.sysid}
             self.known = team
             self.epoch = epoch
             self.offsets.clear()
@@ -150,23 +169,26 @@ class Membership:
         same = peer_epoch <= epoch
         # A peer that publishes no team (a unit test's bare state) is taken as before.
         legacy = team_masks == -1
-        real = np.array([(s in known or lg) and ok for s, ok, lg in zip(ids, same & on_circle, legacy, strict=True)],
-                        dtype=bool)
-        back = [i for i, (s, ok, lg) in enumerate(zip(ids, real, legacy, strict=True))
+        # The per-peer rules on lists: a loop over numpy elements costs several times more.
+        legacy_l = legacy.tolist()
+        real_l = [(s in known or lg) and ok
+                  for s, ok, lg in zip(ids, (same & on_circle).tolist(), legacy_l, strict=True)]
+        back = [i for i, (s, ok, lg) in enumerate(zip(ids, real_l, legacy_l, strict=True))
                 if ok and not lg and s not in prev]
         if back and phase >= 3 and own_pos is not None and peer_pos is not None:
             # Dropped members heard again: taken back only near the team (see Rules.rejoin_m).
-            mine = [i for i, (s, ok) in enumerate(zip(ids, real, strict=True)) if ok and s in prev]
+            mine = [i for i, (s, ok) in enumerate(zip(ids, real_l, strict=True)) if ok and s in prev]
             here = np.vstack([np.asarray(own_pos[:2])[None, :], peer_pos[mine, :2]]).mean(axis=0)
             there = peer_pos[back, :2].mean(axis=0)
             if float(np.hypot(*(here - there))) > self.rules.rejoin_m:
-                real = real.copy()
-                real[back] = False
-        direct = {s for s, ok in zip(ids, real, strict=True) if ok}
-        relayed = set()
-        for s, hm in zip(ids, heard_masks, strict=True):
+                for i in back:
+                    real_l[i] = False
+        real = np.array(real_l, dtype=bool)
+        direct = {s for s, ok in zip(ids, real_l, strict=True) if ok}
+        relayed: set[int] = set()
+        for s, hm in zip(ids, heard_masks.tolist(), strict=True):
             if s in direct and int(hm) > 0:
-                relayed |= set(members_of(int(hm), self.team_ids))
+                relayed.update(self._members_of(int(hm)))
         relayed = (relayed & known) - direct - {self.sysid}
         for s in direct | relayed:
             self.last_heard[s] = now
@@ -195,7 +217,7 @@ class Membership:
             if s not in team:
                 del self.offsets[s]
         return TeamView(np.asarray(real, dtype=bool), ghosts, team, quorate, outsider,
-                        mask_of(team, self.team_ids), mask_of(heard, self.team_ids), tuple(events), unheard)
+                        self._mask_of(team), self._mask_of(heard), tuple(events), unheard)
 
     def ghost_rows(self, now: float, ghosts: Sequence[int], centroid: bool, X: np.ndarray, V: np.ndarray,
                    beacon: tuple[float, float], omega0: float) -> tuple[np.ndarray, np.ndarray]:
@@ -232,6 +254,8 @@ class Membership:
         """Remember where each member heard this tick is relative to the VL (a ghost's offset)."""
         if not self.on:
             return
-        for s, x, v in zip(sysids, X, V, strict=True):
+        # One subtraction for the whole team; each offset is a row of it (never written to).
+        rel, relv = X - vl_pos, V - vl_vel
+        for i, s in enumerate(sysids):
             if s in heard:
-                self.offsets[s] = _Offset(np.array(x - vl_pos), np.array(v - vl_vel), now, beacon)
+                self.offsets[s] = _Offset(rel[i], relv[i], now, beacon)

@@ -312,6 +312,7 @@ class PhaseManager:
     rules: Rules = field(default_factory=Rules)
     _membership: Membership | None = field(default=None, repr=False)
     _team: TeamView | None = field(default=None, repr=False)
+    _patterns: dict[tuple[int, int], tuple[np.ndarray, float]] = field(default_factory=dict, repr=False)
 
     def _V0(self) -> float:
         return self.mission.V0 if self.ground_speed is None else self.ground_speed
@@ -444,11 +445,18 @@ class PhaseManager:
             X, V = X[order], V[order]
         vl = self._virtual_leader(setting, X, V)
         pol = co.polar(X - vl.pos, V - vl.vel)
-        K = co.pattern_gains(setting.M, self.mission.gains.K_pattern)
+        K, U_star = self._pattern(setting.N, setting.M)
         p = co.order_parameters(pol[1], setting.M)
         U = co.potential(pol[1], setting.M, K, p=p)
-        U_star = co.pattern_minimum(setting.N, setting.M, K)
         return _View(setting, X, V, vl, pol, p, U, U_star, setting.members.index(self.sysid))
+
+    def _pattern(self, N: int, M: int) -> tuple[np.ndarray, float]:
+        """The potential's gains K_1..K_M and its minimum U* for N agents: the same every tick."""
+        got = self._patterns.get((N, M))
+        if got is None:
+            K = co.pattern_gains(M, self.mission.gains.K_pattern)
+            got = self._patterns[(N, M)] = (K, co.pattern_minimum(N, M, K))
+        return got
 
     def _setting_of(self, members: list[int]) -> Setting:
         """setting(members), the last one again while neither the team nor Table I changed."""

@@ -113,7 +113,7 @@ def harmonics(theta: ArrayLike, M: int) -> NDArray[np.complex128]:
     """exp(i·m·theta_j) for m = 1..M (rows) and every phase (columns): shape (M, N)."""
     th = np.asarray(theta, dtype=float).reshape(-1)
     if M * th.size <= _EXP_MAX:
-        return np.exp(1j * np.outer(_harmonic_numbers(M), th))
+        return np.exp(1j * (_harmonic_column(M) * th))  # np.outer's product, without its checks
     A, B = _powers(np.exp(1j * th), M)
     return (B[:, None, :] * A[None, :, :]).reshape(-1, th.size)[:M]
 
@@ -122,7 +122,9 @@ def order_parameters(theta: ArrayLike, M: int) -> NDArray[np.complex128]:
     """p_m = (1/N)·sum_j exp(i·m·theta_j) for m = 1..M: O(N·M)."""
     th = np.asarray(theta, dtype=float).reshape(-1)
     if M * th.size <= _EXP_MAX:
-        return np.exp(1j * np.outer(_harmonic_numbers(M), th)).mean(axis=1)
+        # The mean as np.mean takes it (the sum, then a division by the count), without its
+        # checks: a third of this function's cost for a small team.
+        return np.exp(1j * (_harmonic_column(M) * th)).sum(axis=1) / th.size
     A, B = _powers(np.exp(1j * th), M)
     # sum_j B[b, j]·A[a, j] for every (b, a) is one small matrix product.
     return (B @ A.T).reshape(-1)[:M] / th.size
@@ -161,6 +163,12 @@ def _harmonic_numbers(M: int) -> Array:
     m = np.arange(1, M + 1, dtype=float)
     m.setflags(write=False)
     return m
+
+
+@lru_cache(maxsize=256)
+def _harmonic_column(M: int) -> Array:
+    """_harmonic_numbers(M) as a column (M, 1), to multiply a row of phases into (M, N)."""
+    return _harmonic_numbers(M)[:, None]
 
 
 def potential_naive(theta: ArrayLike, M: int, K: ArrayLike) -> float:
@@ -337,6 +345,11 @@ def tie_break_acceleration(r: float, theta: ArrayLike, k: int, K_max: float, K_t
     """The tangential acceleration of agent ``k`` (at ``r`` from the VL) for :func:`tie_break`,
     as u_theta carries dU/dtheta in (3): -K_theta·tie/r along e_theta, faded to 0 at r -> 0."""
     th = np.asarray(theta, dtype=float)
+    # Almost always no other agent is within TIE_EPS, and the push is exactly 0: a loop over the
+    # phases as floats says so for a tenth of tie_break's array operations on a small team.
+    th_k, two_pi = float(th[k]), 2.0 * math.pi
+    if all(abs((th_k - t + math.pi) % two_pi - math.pi) >= TIE_EPS for j, t in enumerate(th.tolist()) if j != k):
+        return np.zeros(2)
     tie = float(tie_break(th, [k], K_max)[0])
     if tie == 0.0:
         return np.zeros(2)
@@ -348,7 +361,8 @@ def centre_of_mass(X: ArrayLike, V: ArrayLike) -> tuple[Array, Array]:
     """The VL of Eq. (8): the team's centre of mass and its velocity."""
     X = np.asarray(X, dtype=float)
     V = np.asarray(V, dtype=float)
-    return X.mean(axis=0), V.mean(axis=0)
+    # The means as ndarray.mean takes them (sum, then divide by the count), without its checks.
+    return X.sum(axis=0) / X.shape[0], V.sum(axis=0) / V.shape[0]
 
 
 def law3(
