@@ -43,6 +43,8 @@ class Phase(IntEnum):
     MISSION = 4
 
 
+_MISSION = int(Phase.MISSION)  # an IntEnum against an array costs a conversion per tick
+
 # The published flag bits live in the protocol, so that the GCS reads them without onboard.
 # As ints for the per-tick arithmetic: an IntFlag operation costs a microsecond.
 _ON_CIRCLE, _PATTERN, _READY, _SYNCED, _FORMED, _COMPLETE, _ALONE = (
@@ -344,7 +346,7 @@ class PhaseManager:
         m = self.mission
         events: list[AgentEvent] = []
         c = peer_columns(peers)
-        live = np.flatnonzero((c.age <= m.peers.timeout) & (c.sysid != self.sysid))  # live_peers()
+        live = ((c.age <= m.peers.timeout) & (c.sysid != self.sysid)).nonzero()[0]  # live_peers()
         epoch, phase = c.epoch[live], c.phase[live]
 
         # 1. Operator command with a fresh epoch.
@@ -352,7 +354,7 @@ class PhaseManager:
             self._new_epoch(command.epoch, command.code, events, "operator")
         # 2. A newer epoch seen in a peer's state: follow it as if commanded (the first such).
         if live.size:
-            j = int(np.argmax(epoch))
+            j = int(epoch.argmax())
             if supersedes(int(epoch[j]), self.epoch):
                 code = command_of_phase(int(phase[j]))
                 self._new_epoch(int(epoch[j]), code, events, f"peer {int(c.sysid[live[j]])}")
@@ -366,7 +368,7 @@ class PhaseManager:
             if ahead > self.phase:
                 self._enter(ahead, events, "adopted from a peer")
             if self.phase == Phase.MISSION:
-                wps = c.flags[live[same & (phase == Phase.MISSION)]] >> WP_SHIFT
+                wps = c.flags[live[same & (phase == _MISSION)]] >> WP_SHIFT
                 self.wp_index = max(self.wp_index, int(wps.max())) if wps.size else self.wp_index
 
         wait = int(Phase.WAIT)
@@ -420,12 +422,10 @@ class PhaseManager:
         ghosts = self._team.ghosts if self._team is not None else ()
         n_heard = members.sysid.size + 1
         n = n_heard + len(ghosts)
-        ids = np.empty(n, dtype=np.int64)
-        ids[0] = self.sysid
-        ids[1:n_heard] = members.sysid
-        ids[n_heard:] = ghosts
-        order = np.argsort(ids, kind="stable")
-        ranked = ids[order].tolist()
+        # The sysids as a list: sorting a few ints is cheaper than the arrays' calls.
+        ids = [self.sysid, *members.sysid.tolist(), *ghosts]
+        order = sorted(range(n), key=ids.__getitem__)  # stable, as np.argsort(kind="stable")
+        ranked = [ids[i] for i in order]
         setting = self._setting_of(ranked)
         X = np.empty((n, 2))
         V = np.empty((n, 2))
@@ -440,22 +440,24 @@ class PhaseManager:
                 self._now, ghosts, setting.vl == "centroid", X[:n_heard], V[:n_heard], beacon, setting.omega0)
         if n > 1:
             if len(set(ranked)) < n:  # a sysid twice: each of its rows holds its last state
-                last = {s: i for i, s in enumerate(ids.tolist())}
-                order = np.array([last[s] for s in setting.members])
-            X, V = X[order], V[order]
+                last = {s: i for i, s in enumerate(ids)}
+                order = [last[s] for s in setting.members]
+            perm = np.array(order)
+            X, V = X[perm], V[perm]
         vl = self._virtual_leader(setting, X, V)
         pol = co.polar(X - vl.pos, V - vl.vel)
-        K, U_star = self._pattern(setting.N, setting.M)
+        weights, U_star = self._pattern(setting.N, setting.M)
         p = co.order_parameters(pol[1], setting.M)
-        U = co.potential(pol[1], setting.M, K, p=p)
+        U = co.potential_of_order(p, weights)
         return _View(setting, X, V, vl, pol, p, U, U_star, setting.members.index(self.sysid))
 
     def _pattern(self, N: int, M: int) -> tuple[np.ndarray, float]:
-        """The potential's gains K_1..K_M and its minimum U* for N agents: the same every tick."""
+        """The potential's weights (co.potential_weights) and its minimum U* for N agents in M
+        groups: the same every tick."""
         got = self._patterns.get((N, M))
         if got is None:
             K = co.pattern_gains(M, self.mission.gains.K_pattern)
-            got = self._patterns[(N, M)] = (K, co.pattern_minimum(N, M, K))
+            got = self._patterns[(N, M)] = (co.potential_weights(N, M, K), co.pattern_minimum(N, M, K))
         return got
 
     def _setting_of(self, members: list[int]) -> Setting:
@@ -478,7 +480,7 @@ class PhaseManager:
         # restarts the filters, so those left out are not missed.
         signals = {"own_r": abs(float(r[k]) - setting.r0), "dU": v.U - v.U_star}
         if self.phase >= Phase.TRANSITION:
-            signals["max_r"] = float(np.max(np.abs(r - setting.r0)))
+            signals["max_r"] = float(np.abs(r - setting.r0).max())
         if self.phase == Phase.TRANSITION:
             signals["spread"] = co.phase_spread(theta)
         f = tm.smooth(now, t.filter_s, **signals)

@@ -26,6 +26,38 @@ from onboard.law.coordination import Array
 
 D_MIN = 0.5  # m; the potential is singular at d = 0
 _SIDE = 0.5  # m of rightward offset that gives a head-on closest approach its side
+# Up to this many others, a loop over floats first tells whether any pair can act at all (almost
+# never in flight): a tenth of the array operations' cost for a small team.
+_FEW = 8
+
+
+def _clear(p: np.ndarray, Q: np.ndarray, radius: float, vertical_margin: float, own_vel: ArrayLike | None,
+           others_vel: ArrayLike | None, horizon: float) -> bool:
+    """No pair of avoidance_acceleration is inside ``radius``: each closest approach is farther
+    than radius + _SIDE (and a micrometre for the rounding), the bound of its side offset."""
+    px, py, pz = p[:3].tolist()
+    ahead = horizon > 0.0 and own_vel is not None and others_vel is not None
+    if ahead:
+        vo = np.asarray(own_vel, dtype=float).reshape(-1)
+        W = np.asarray(others_vel, dtype=float)
+        vx, vy = vo[:2].tolist()
+        rows = W.reshape(-1, W.shape[-1])[:, :2].tolist()
+    else:
+        vx = vy = 0.0
+        rows = [[0.0, 0.0]] * len(Q)
+    bound = radius + _SIDE + 1e-6
+    for (qx, qy, qz), (ux, uy) in zip(Q.tolist(), rows, strict=True):
+        if not abs(qz - pz) < vertical_margin:
+            continue
+        cx, cy = px - qx, py - qy
+        wx, wy = vx - ux, vy - uy
+        w2 = wx * wx + wy * wy
+        if ahead and w2 > 1e-6:
+            t = min(max(-(cx * wx + cy * wy) / w2, 0.0), horizon)
+            cx, cy = cx + wx * t, cy + wy * t
+        if not cx * cx + cy * cy > bound * bound:
+            return False
+    return True
 
 
 def avoidance_acceleration(
@@ -41,6 +73,8 @@ def avoidance_acceleration(
     p = np.asarray(own, dtype=float).reshape(-1)
     Q = np.asarray(others, dtype=float).reshape(-1, 3)
     if Q.size == 0:
+        return np.zeros(2)
+    if len(Q) <= _FEW and _clear(p, Q, radius, vertical_margin, own_vel, others_vel, horizon):
         return np.zeros(2)
     near = np.abs(Q[:, 2] - p[2]) < vertical_margin
     if not np.any(near):

@@ -137,11 +137,20 @@ def potential(theta: ArrayLike, M: int, K: ArrayLike, *, p: ArrayLike | None = N
     ``p``: the order parameters of ``theta`` if already computed (order_parameters(theta, M)).
     """
     th = np.asarray(theta, dtype=float)
-    N = th.size
-    Kv = _gains(K, M)
     p = order_parameters(th, M) if p is None else np.asarray(p)
+    return potential_of_order(p, potential_weights(th.size, M, K))
+
+
+def potential_weights(N: int, M: int, K: ArrayLike) -> Array:
+    """K_m·N/(2m²) for m = 1..M: Eq. (1) is their sum weighted by |p_m|² (potential_of_order)."""
     m = _harmonic_numbers(M)
-    return float((Kv * N / (2.0 * m * m) * (p.real**2 + p.imag**2)).sum())
+    return _gains(K, M) * N / (2.0 * m * m)
+
+
+def potential_of_order(p: NDArray[np.complex128], weights: Array) -> float:
+    """U of Eq. (1) from the order parameters ``p`` and ``potential_weights`` of the team: what
+    potential() computes, for a caller that keeps the weights of a team's (N, M, K)."""
+    return float((weights * (p.real**2 + p.imag**2)).sum())
 
 
 def potential_gradient(theta: ArrayLike, M: int, K: ArrayLike) -> Array:

@@ -96,13 +96,21 @@ def waypoint_acceleration(pos: ArrayLike, vel: ArrayLike, target: ArrayLike, V0:
     needs (1 + r0·omega/V0) times the VL's speed, and a VL turning as hard as one aircraft
     could would tear the formation apart at every waypoint.
     """
-    p = np.asarray(pos, dtype=float)
-    d = np.asarray(target, dtype=float) - p
-    dist = float(np.hypot(d[0], d[1]))
-    desired = d / dist * V0 if dist > 1e-6 else np.zeros(2)
-    u = K_v * (desired - np.asarray(vel, dtype=float))
-    n = float(np.hypot(u[0], u[1]))
-    return u * (a_max / n) if n > a_max else u
+    # On floats: the same IEEE operations as on 2-element arrays, at a fraction of their cost
+    # (np.hypot kept: math.hypot rounds differently).
+    px, py = np.asarray(pos, dtype=float).tolist()
+    tx, ty = np.asarray(target, dtype=float).tolist()
+    vx, vy = np.asarray(vel, dtype=float).tolist()
+    dx, dy = tx - px, ty - py
+    dist = float(np.hypot(dx, dy))
+    if dist > 1e-6:
+        ux, uy = K_v * (dx / dist * V0 - vx), K_v * (dy / dist * V0 - vy)
+    else:
+        ux, uy = K_v * (0.0 - vx), K_v * (0.0 - vy)
+    n = float(np.hypot(ux, uy))
+    if n > a_max:
+        ux, uy = ux * (a_max / n), uy * (a_max / n)
+    return np.array([ux, uy])
 
 
 def departure_point(center: ArrayLike, R0: float, direction: float, wp1: ArrayLike) -> Array:
