@@ -20,8 +20,13 @@ def tick_row(now: float, sysid: int, own: Any, tick: Any) -> tuple:
     """The row of ``TICK_COLUMNS`` for one ``core.Tick`` of agent ``sysid`` with state ``own``."""
     d = tick.decision
     c = tick.command
-    k = d.setting.members.index(sysid) if sysid in d.setting.members else 0
-    r = float(np.hypot(*(d.team_pos[k] - d.vl.pos))) if len(d.team_pos) else math.nan
+    members = d.setting.members
+    k = members.index(sysid) if sysid in members else 0
+    if len(d.team_pos):
+        (x, y), (vx, vy) = d.team_pos[k].tolist(), d.vl.pos[:2].tolist()
+        r = float(np.hypot(x - vx, y - vy))  # np.hypot: math.hypot rounds differently
+    else:
+        r = math.nan
     return (
         round(now, 2), sysid, int(d.phase), d.epoch, int(d.flags), own.pos[0], own.pos[1], own.pos[2],
         own.vel[0], own.vel[1], float(d.vl.pos[0]), float(d.vl.pos[1]), r, d.setting.r0,

@@ -312,7 +312,7 @@ def accelerations(
         )
     if constraint is not None:
         j, theta_d = constraint
-        pull = g.K_thetad * np.sin(theta[j] - theta_d) / rs
+        pull = g.K_thetad * sin(theta[j] - theta_d) / rs
         u_th = u_th - (np.where(idx == j, pull, 0.0) if idx.size != 1 else (float(pull) if k == j else 0.0))
     # At the VL itself theta is atan2(0, 0): the tangential direction, and with it every
     # u_theta term (the phase constraint's pull most of all: a constant K_thetad/R_MIN towards
@@ -322,6 +322,9 @@ def accelerations(
     u_th = u_th * (r / rs)
     c, s = cos(th), sin(th)
     A = np.asarray(A_vl, dtype=float)
+    if idx.size == 1:  # one row of floats: one array built rather than two columns written
+        a0, a1 = A[:2].tolist()
+        return np.array([[u_r * c - u_th * s + a0, u_r * s + u_th * c + a1]])
     out = np.empty((idx.size, 2))
     out[:, 0] = u_r * c - u_th * s + A[0]
     out[:, 1] = u_r * s + u_th * c + A[1]
