@@ -427,6 +427,13 @@ class PhaseManager:
         order = sorted(range(n), key=ids.__getitem__)  # stable, as np.argsort(kind="stable")
         ranked = [ids[i] for i in order]
         setting = self._setting_of(ranked)
+        if not ghosts and len(set(ranked)) == n:
+            # The common case: the rows put in sysid order as lists, one array each.
+            xs = [own.pos[:2], *members.pos[:, :2].tolist()]
+            vs = [own.vel[:2], *members.vel[:, :2].tolist()]
+            X = np.array([xs[i] for i in order], dtype=float)
+            V = np.array([vs[i] for i in order], dtype=float)
+            return self._view_of(setting, X, V)
         X = np.empty((n, 2))
         V = np.empty((n, 2))
         X[0] = own.pos[:2]
@@ -444,6 +451,10 @@ class PhaseManager:
                 order = [last[s] for s in setting.members]
             perm = np.array(order)
             X, V = X[perm], V[perm]
+        return self._view_of(setting, X, V)
+
+    def _view_of(self, setting: Setting, X: np.ndarray, V: np.ndarray) -> _View:
+        """The view of the team ``X``, ``V`` (rows in setting.members order)."""
         vl = self._virtual_leader(setting, X, V)
         pol = co.polar(X - vl.pos, V - vl.vel)
         weights, U_star = self._pattern(setting.N, setting.M)

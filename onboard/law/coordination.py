@@ -450,5 +450,6 @@ def lyapunov(
 def phase_spread(theta: ArrayLike) -> float:
     """Largest angular distance (rad) of a phase from the team's circular mean."""
     th = np.asarray(theta, dtype=float)
-    mean = math.atan2(float(np.sin(th).mean()), float(np.cos(th).mean()))
-    return float(np.max(np.abs(np.angle(np.exp(1j * (th - mean))))))
+    # The means and the maximum as the ndarray methods take them, without their checks.
+    mean = math.atan2(float(np.sin(th).sum() / th.size), float(np.cos(th).sum() / th.size))
+    return float(np.abs(np.angle(np.exp(1j * (th - mean)))).max())
