@@ -113,7 +113,7 @@ def harmonics(theta: ArrayLike, M: int) -> NDArray[np.complex128]:
     """exp(i·m·theta_j) for m = 1..M (rows) and every phase (columns): shape (M, N)."""
     th = np.asarray(theta, dtype=float).reshape(-1)
     if M * th.size <= _EXP_MAX:
-        return np.exp(1j * np.outer(_harmonic_numbers(M), th))
+        return np.exp(1j * (_harmonic_column(M) * th))  # np.outer's product, without its checks
     A, B = _powers(np.exp(1j * th), M)
     return (B[:, None, :] * A[None, :, :]).reshape(-1, th.size)[:M]
 
@@ -122,7 +122,9 @@ def order_parameters(theta: ArrayLike, M: int) -> NDArray[np.complex128]:
     """p_m = (1/N)·sum_j exp(i·m·theta_j) for m = 1..M: O(N·M)."""
     th = np.asarray(theta, dtype=float).reshape(-1)
     if M * th.size <= _EXP_MAX:
-        return np.exp(1j * np.outer(_harmonic_numbers(M), th)).mean(axis=1)
+        # The mean as np.mean takes it (the sum, then a division by the count), without its
+        # checks: a third of this function's cost for a small team.
+        return np.exp(1j * (_harmonic_column(M) * th)).sum(axis=1) / th.size
     A, B = _powers(np.exp(1j * th), M)
     # sum_j B[b, j]·A[a, j] for every (b, a) is one small matrix product.
     return (B @ A.T).reshape(-1)[:M] / th.size
@@ -135,11 +137,20 @@ def potential(theta: ArrayLike, M: int, K: ArrayLike, *, p: ArrayLike | None = N
     ``p``: the order parameters of ``theta`` if already computed (order_parameters(theta, M)).
     """
     th = np.asarray(theta, dtype=float)
-    N = th.size
-    Kv = _gains(K, M)
     p = order_parameters(th, M) if p is None else np.asarray(p)
+    return potential_of_order(p, potential_weights(th.size, M, K))
+
+
+def potential_weights(N: int, M: int, K: ArrayLike) -> Array:
+    """K_m·N/(2m²) for m = 1..M: Eq. (1) is their sum weighted by |p_m|² (potential_of_order)."""
     m = _harmonic_numbers(M)
-    return float((Kv * N / (2.0 * m * m) * (p.real**2 + p.imag**2)).sum())
+    return _gains(K, M) * N / (2.0 * m * m)
+
+
+def potential_of_order(p: NDArray[np.complex128], weights: Array) -> float:
+    """U of Eq. (1) from the order parameters ``p`` and ``potential_weights`` of the team: what
+    potential() computes, for a caller that keeps the weights of a team's (N, M, K)."""
+    return float((weights * (p.real**2 + p.imag**2)).sum())
 
 
 def potential_gradient(theta: ArrayLike, M: int, K: ArrayLike) -> Array:
@@ -161,6 +172,12 @@ def _harmonic_numbers(M: int) -> Array:
     m = np.arange(1, M + 1, dtype=float)
     m.setflags(write=False)
     return m
+
+
+@lru_cache(maxsize=256)
+def _harmonic_column(M: int) -> Array:
+    """_harmonic_numbers(M) as a column (M, 1), to multiply a row of phases into (M, N)."""
+    return _harmonic_numbers(M)[:, None]
 
 
 def potential_naive(theta: ArrayLike, M: int, K: ArrayLike) -> float:
@@ -295,7 +312,7 @@ def accelerations(
         )
     if constraint is not None:
         j, theta_d = constraint
-        pull = g.K_thetad * np.sin(theta[j] - theta_d) / rs
+        pull = g.K_thetad * sin(theta[j] - theta_d) / rs
         u_th = u_th - (np.where(idx == j, pull, 0.0) if idx.size != 1 else (float(pull) if k == j else 0.0))
     # At the VL itself theta is atan2(0, 0): the tangential direction, and with it every
     # u_theta term (the phase constraint's pull most of all: a constant K_thetad/R_MIN towards
@@ -305,6 +322,9 @@ def accelerations(
     u_th = u_th * (r / rs)
     c, s = cos(th), sin(th)
     A = np.asarray(A_vl, dtype=float)
+    if idx.size == 1:  # one row of floats: one array built rather than two columns written
+        a0, a1 = A[:2].tolist()
+        return np.array([[u_r * c - u_th * s + a0, u_r * s + u_th * c + a1]])
     out = np.empty((idx.size, 2))
     out[:, 0] = u_r * c - u_th * s + A[0]
     out[:, 1] = u_r * s + u_th * c + A[1]
@@ -337,6 +357,11 @@ def tie_break_acceleration(r: float, theta: ArrayLike, k: int, K_max: float, K_t
     """The tangential acceleration of agent ``k`` (at ``r`` from the VL) for :func:`tie_break`,
     as u_theta carries dU/dtheta in (3): -K_theta·tie/r along e_theta, faded to 0 at r -> 0."""
     th = np.asarray(theta, dtype=float)
+    # Almost always no other agent is within TIE_EPS, and the push is exactly 0: a loop over the
+    # phases as floats says so for a tenth of tie_break's array operations on a small team.
+    th_k, two_pi = float(th[k]), 2.0 * math.pi
+    if all(abs((th_k - t + math.pi) % two_pi - math.pi) >= TIE_EPS for j, t in enumerate(th.tolist()) if j != k):
+        return np.zeros(2)
     tie = float(tie_break(th, [k], K_max)[0])
     if tie == 0.0:
         return np.zeros(2)
@@ -348,7 +373,8 @@ def centre_of_mass(X: ArrayLike, V: ArrayLike) -> tuple[Array, Array]:
     """The VL of Eq. (8): the team's centre of mass and its velocity."""
     X = np.asarray(X, dtype=float)
     V = np.asarray(V, dtype=float)
-    return X.mean(axis=0), V.mean(axis=0)
+    # The means as ndarray.mean takes them (sum, then divide by the count), without its checks.
+    return X.sum(axis=0) / X.shape[0], V.sum(axis=0) / V.shape[0]
 
 
 def law3(
@@ -424,5 +450,6 @@ def lyapunov(
 def phase_spread(theta: ArrayLike) -> float:
     """Largest angular distance (rad) of a phase from the team's circular mean."""
     th = np.asarray(theta, dtype=float)
-    mean = math.atan2(float(np.sin(th).mean()), float(np.cos(th).mean()))
-    return float(np.max(np.abs(np.angle(np.exp(1j * (th - mean))))))
+    # The means and the maximum as the ndarray methods take them, without their checks.
+    mean = math.atan2(float(np.sin(th).sum() / th.size), float(np.cos(th).sum() / th.size))
+    return float(np.abs(np.angle(np.exp(1j * (th - mean)))).max())
