@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import secrets
 import threading
 import time
 from collections import deque
@@ -217,7 +218,11 @@ class PeerLink:
         self._epoch = EpochInfo()
         self._decision: tuple[int, AckResult] = (-1, AckResult.ACCEPTED)  # last ack(): epoch, result
         self._phase = 0
-        self._seq = 0
+        # A random start (below _SEQ_START): two daemons started at the same instant on one
+        # aircraft stamp their states with the same autopilot times, and counting alike from 0
+        # each took the other's (seq, stamp) for its own echo, so that one of the pair never saw
+        # its twin. The start stays far inside the twins' tie (TWIN_TIE_SEQ, 220).
+        self._seq = secrets.randbelow(_SEQ_START)
         # Our states' recent seqs, and the authenticated, fresh states on our own sysid that we
         # never sent: another vl-onboard with our sysid (monotonic time seen, its seq).
         self._sent: dict[int, int] = {}  # seq -> time_ms of our recent states
@@ -772,6 +777,7 @@ class PeerLink:
         return round(self._clock() * 1000)
 
 
+_SEQ_START: Final = 64
 _OWN_SEQS: Final = 512  # ~40 s of our states at 10 Hz with the other kinds between them
 # ms beyond the staleness limit a twin's stamp may be off ours: its autopilot is ours, but its
 # clock estimate is its own (2.2 s apart at 10x). A replay of our own recent states is told

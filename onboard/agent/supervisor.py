@@ -45,11 +45,12 @@ LOITER_RETRY_S = 2.0  # s (wall) between LOITERs asked for an invalid position (
 STATUS_LOST_S = 1.0  # s (wall) between statuses while the telemetry is lost (no tick paces them)
 TWIN_CHECK_S = 1.0  # s (wall) between looks for another daemon on our sysid
 # Seqs (every message a daemon sends, about 11 a second) within which two twins cannot tell
-# which started first: about 10 s. The two seqs are compared at one autopilot time (the
-# states' stamp), to a few seqs, but two processes started together by hand, or at a speed-up
-# (the tests fly 10x: 0.3 s of start-up is 3 s of autopilot time), count seconds apart; at 30
-# seqs the two sides of one pair fell either side of the line.
-TWIN_TIE_SEQ = 110
+# which started first: about 20 s. The two seqs are compared at one autopilot time (the
+# states' stamp), to a few seqs, but each daemon starts counting at random below 64
+# (onboard/adapters/peers.py), and two processes started together by hand, or at a speed-up
+# (0.3 s of start-up is 3 s of autopilot time at 10x), count seconds apart; at 30 seqs the two
+# sides of one pair fell either side of the line. Within it both stop: the cautious side.
+TWIN_TIE_SEQ = 220
 STOP_CONFIRM_S = 3.0  # s (wall) the stop mode is asked for until the autopilot confirms it
 STOP_RESEND_S = 0.5  # s (wall) between two asks: a DO_SET_MODE may be lost, an ACK too
 
