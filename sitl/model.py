@@ -135,8 +135,8 @@ def slipping_params() -> ModelParams:
 def porpoising_params() -> ModelParams:
     """The fitted airframe with ArduPlane SITL's TECS porpoising under the formation law's speed
     demands (docs/design.md), the command lines' default: on examples/paper.toml, seeds 0-7, its
-    phases last as long as ArduPlane's (within 10 % on average) and its formation is as loose
-    (phase-4 p95 mean 1.98 m against ArduPlane's 2.0; 0.2 without the swing)."""
+    phases last as long as ArduPlane's (within 15 % on average) and its formation is as loose
+    (phase-4 p95 mean 1.98 m against ArduPlane's 2.05; 0.2 without the swing)."""
     return ModelParams(porpoise_climb=PORPOISE_CLIMB)
 
 
