@@ -312,8 +312,9 @@ class Daemon:
         if self.peers is None or not self.sup.twin_due(wall):
             return
         seqs = self.peers.twin_seqs(count=TWIN_COUNT)
-        v = self.sup.twin(None if seqs is None else seqs[0], self.peers.seq if seqs is None else seqs[1],
-                          commanding=not self.peers.twin_holds())
+        if seqs is None:
+            return
+        v = self.sup.twin(*seqs, commanding=not self.peers.twin_holds())
         self._emit(v.events)
         if v.stop:
             self.stop.set()

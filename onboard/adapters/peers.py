@@ -574,15 +574,18 @@ class PeerLink:
                     and self._sent.get(msg.seq) != msg.time_ms:
                 self._twins.append((time.monotonic(), msg.seq, bool(msg.flags & Flag.HOLD), msg.time_ms))
 
+    def _recent_twins(self, window_s: float) -> list[tuple[float, int, bool, int]]:
+        """The twin's states (wall, seq, holds, time_ms) seen within ``window_s``; under the lock."""
+        t = time.monotonic()
+        return [e for e in self._twins if t - e[0] <= window_s]
+
     def twin(self, window_s: float = 5.0, count: int = 3) -> int | None:
         """Another daemon publishing our sysid: the highest seq it sent within ``window_s``
         (seen at least ``count`` times, so that one stray capture is not a twin); else None.
 
         Seqs count up from the start, so the daemon with the lower seq is the later one."""
-        t = time.monotonic()
-        with self._lock:
-            seen = [q for w, q, _, _ in self._twins if t - w <= window_s]
-        return max(seen) if len(seen) >= count else None
+        seqs = self.twin_seqs(window_s, count)
+        return None if seqs is None else seqs[0]
 
     def twin_seqs(self, window_s: float = 5.0, count: int = 3) -> tuple[int, int] | None:
         """The twin's highest seq (as :meth:`twin`) and ours at the same autopilot time, or None.
@@ -590,12 +593,11 @@ class PeerLink:
         Both daemons stamp their states with the one autopilot's time, so the two seqs of one
         stamp compare their starts. Our seq now would not: the twin's state is a latency old, and
         at 10x that is tens of seqs, by which each of two twins saw the other as the later."""
-        t = time.monotonic()
         with self._lock:
-            seen = [(q, ms) for w, q, _, ms in self._twins if t - w <= window_s]
+            seen = self._recent_twins(window_s)
             if len(seen) < count:
                 return None
-            q, ms = max(seen)
+            _, q, _, ms = max(seen, key=lambda e: (e[1], e[3]))
             ours = [s for s, sent_ms in self._sent.items() if sent_ms <= ms]
             return q, max(ours) if ours else min(self._sent, default=self._seq)
 
@@ -603,9 +605,8 @@ class PeerLink:
         """Whether every state of the twin within ``window_s`` says it holds (Flag.HOLD): it
         does not command, as a daemon that refused at its start-up says in the states it sends
         to be reported."""
-        t = time.monotonic()
         with self._lock:
-            holds = [h for w, _, h, _ in self._twins if t - w <= window_s]
+            holds = [h for _, _, h, _ in self._recent_twins(window_s)]
         return bool(holds) and all(holds)
 
     @property

@@ -58,7 +58,6 @@ class AgentCore:
     turn: TurnEfficiency = field(init=False)
     _last_mode: int | None = None
     _vel_f: tuple[float, float, float, float] | None = None  # (t, ve, vn, vu) of the velocity filter
-    _patterns: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         if self.sysid not in self.mission.team.sysids:
@@ -114,20 +113,20 @@ class AgentCore:
 
         s = d.setting
         k = s.members.index(self.sysid)
-        K, K_max = self._pattern(s.M)
+        pat = co.pattern(s.N, s.M, m.gains.K_pattern)
         constraint = None
         if s.constraint is not None:
             constraint = (s.members.index(s.constraint[0]), s.constraint[1])
         # The phase manager's polar state and p_m are those of this very team and VL.
         acc = co.accelerations(
-            d.team_pos, d.team_vel, d.vl.pos, d.vl.vel, d.vl.acc, M=s.M, K=K, r0=s.r0,
+            d.team_pos, d.team_vel, d.vl.pos, d.vl.vel, d.vl.acc, M=s.M, K=pat.K, r0=s.r0,
             omega0=s.omega0, gains=m.gains, constraint=constraint, simplified=m.gains.simplified,
             agents=[k], polar_state=None if d.cache is None else d.cache.polar,
             p=None if d.cache is None else d.cache.order,
         )[0]
         if s.M > 1 and len(s.members) > 1:
             pol = d.cache.polar if d.cache is not None else co.polar(d.team_pos - d.vl.pos, d.team_vel - d.vl.vel)
-            acc = acc + co.tie_break_acceleration(float(pol[0][k]), pol[1], k, K_max, m.gains.K_theta)
+            acc = acc + co.tie_break_acceleration(float(pol[0][k]), pol[1], k, pat.K_max, m.gains.K_theta)
         if s.omega0 != 0.0:
             if m.gains.simplified:
                 acc = _turn_feedforward(acc, d.team_pos[k] - d.vl.pos, d.team_vel[k] - d.vl.vel, s.omega0)
@@ -155,14 +154,6 @@ class AgentCore:
         if by_roll:
             actions.append(AttitudeTarget(cmd.roll))
         return Tick(d, total, avoid, cmd, tuple(actions), True, self.turn.value, vel)
-
-    def _pattern(self, M: int) -> tuple[np.ndarray, float]:
-        """The potential's gains K_1..K_M and their largest magnitude, the same every tick."""
-        got = self._patterns.get(M)
-        if got is None:
-            K = co.pattern_gains(M, self.mission.gains.K_pattern)
-            got = self._patterns[M] = (K, float(np.max(np.abs(K))))
-        return got
 
     def _filtered_velocity(self, now: float, own: OwnState) -> tuple[float, float, float]:
         """The velocity the laws fly on: ``own.vel`` low-passed over ``autopilot.velocity_filter_s``.

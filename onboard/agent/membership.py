@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -65,6 +66,17 @@ def mask_of(sysids: Iterable[int], team: Sequence[int]) -> int:
 def members_of(mask: int, team: Sequence[int]) -> tuple[int, ...]:
     """The sysids a mask names."""
     return tuple(s for i, s in enumerate(team[:MAX_TEAM]) if mask >> i & 1)
+
+
+# Every tick the masks name the same few sets, and mask_of and members_of are O(team) each.
+@lru_cache(maxsize=256)
+def _mask_of(sysids: frozenset[int], team: tuple[int, ...]) -> int:
+    return mask_of(sysids, team)
+
+
+@lru_cache(maxsize=256)
+def _members_of(mask: int, team: tuple[int, ...]) -> tuple[int, ...]:
+    return members_of(mask, team)
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,25 +117,6 @@ class Membership:
     epoch: int | None = None
     last_heard: dict[int, float] = field(default_factory=dict)
     offsets: dict[int, _Offset] = field(default_factory=dict)
-    # Per tick the masks name the same few sets: mask_of and members_of are O(team) each.
-    _masks: dict[frozenset[int], int] = field(default_factory=dict, repr=False)
-    _named: dict[int, tuple[int, ...]] = field(default_factory=dict, repr=False)
-
-    def _mask_of(self, sysids: frozenset[int]) -> int:
-        mask = self._masks.get(sysids)
-        if mask is None:
-            if len(self._masks) > 64:  # sets that come and go (lossy links): keep it small
-                self._masks.clear()
-            mask = self._masks[sysids] = mask_of(sysids, self.team_ids)
-        return mask
-
-    def _members_of(self, mask: int) -> tuple[int, ...]:
-        named = self._named.get(mask)
-        if named is None:
-            if len(self._named) > 64:
-                self._named.clear()
-            named = self._named[mask] = members_of(mask, self.team_ids)
-        return named
 
     @property
     def on(self) -> bool:
@@ -188,7 +181,7 @@ class Membership:
         relayed: set[int] = set()
         for s, hm in zip(ids, heard_masks.tolist(), strict=True):
             if s in direct and int(hm) > 0:
-                relayed.update(self._members_of(int(hm)))
+                relayed.update(_members_of(int(hm), self.team_ids))
         relayed = (relayed & known) - direct - {self.sysid}
         for s in direct | relayed:
             self.last_heard[s] = now
@@ -217,7 +210,7 @@ class Membership:
             if s not in team:
                 del self.offsets[s]
         return TeamView(np.asarray(real, dtype=bool), ghosts, team, quorate, outsider,
-                        self._mask_of(team), self._mask_of(heard), tuple(events), unheard)
+                        _mask_of(team, self.team_ids), _mask_of(heard, self.team_ids), tuple(events), unheard)
 
     def ghost_rows(self, now: float, ghosts: Sequence[int], centroid: bool, X: np.ndarray, V: np.ndarray,
                    beacon: tuple[float, float], omega0: float) -> tuple[np.ndarray, np.ndarray]:

@@ -314,7 +314,6 @@ class PhaseManager:
     rules: Rules = field(default_factory=Rules)
     _membership: Membership | None = field(default=None, repr=False)
     _team: TeamView | None = field(default=None, repr=False)
-    _patterns: dict[tuple[int, int], tuple[np.ndarray, float]] = field(default_factory=dict, repr=False)
 
     def _V0(self) -> float:
         return self.mission.V0 if self.ground_speed is None else self.ground_speed
@@ -457,19 +456,10 @@ class PhaseManager:
         """The view of the team ``X``, ``V`` (rows in setting.members order)."""
         vl = self._virtual_leader(setting, X, V)
         pol = co.polar(X - vl.pos, V - vl.vel)
-        weights, U_star = self._pattern(setting.N, setting.M)
+        pat = co.pattern(setting.N, setting.M, self.mission.gains.K_pattern)
         p = co.order_parameters(pol[1], setting.M)
-        U = co.potential_of_order(p, weights)
-        return _View(setting, X, V, vl, pol, p, U, U_star, setting.members.index(self.sysid))
-
-    def _pattern(self, N: int, M: int) -> tuple[np.ndarray, float]:
-        """The potential's weights (co.potential_weights) and its minimum U* for N agents in M
-        groups: the same every tick."""
-        got = self._patterns.get((N, M))
-        if got is None:
-            K = co.pattern_gains(M, self.mission.gains.K_pattern)
-            got = self._patterns[(N, M)] = (co.potential_weights(N, M, K), co.pattern_minimum(N, M, K))
-        return got
+        U = co.potential_of_order(p, pat.weights)
+        return _View(setting, X, V, vl, pol, p, U, pat.U_star, setting.members.index(self.sysid))
 
     def _setting_of(self, members: list[int]) -> Setting:
         """setting(members), the last one again while neither the team nor Table I changed."""

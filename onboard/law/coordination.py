@@ -86,6 +86,26 @@ def pattern_minimum(N: int, M: int, K: ArrayLike) -> float:
     return float(np.asarray(K, dtype=float)[M - 1]) * N / (2.0 * M * M)
 
 
+@dataclass(frozen=True, slots=True)
+class Pattern:
+    """What the laws read of an (M,N)-pattern's potential, the same at every tick of a team."""
+
+    K: Array  # K_1..K_M (pattern_gains), read-only
+    K_max: float  # max |K_m|: the tie-break's scale
+    weights: Array  # potential_weights: Eq. (1) is their sum weighted by |p_m|², read-only
+    U_star: float  # pattern_minimum
+
+
+@lru_cache(maxsize=256)
+def pattern(N: int, M: int, magnitude: float) -> Pattern:
+    """The Pattern of N agents in M groups with gains of ``magnitude`` (Gains.K_pattern), cached:
+    the phase manager and the core ask for it at every tick."""
+    K = _pattern_gains(int(M), float(magnitude))
+    w = potential_weights(N, M, K)
+    w.setflags(write=False)
+    return Pattern(K, float(np.max(np.abs(K))), w, pattern_minimum(N, M, K))
+
+
 # Below this many harmonics (M·N) the complex exponentials are cheaper than the products.
 _EXP_MAX = 256
 
